@@ -1,0 +1,50 @@
+//! The one place where core errors become Python exceptions, and where panics are stopped.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+
+use pyo3::create_exception;
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+
+create_exception!(_native, ModelError, PyValueError, "A URDF that cannot be loaded or fails validation.");
+
+pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("ModelError", m.py().get_type::<ModelError>())?;
+    Ok(())
+}
+
+/// Bad input from Python (wrong shape, NaN, unknown key): ValueError with the message as given.
+pub(crate) fn value_error(msg: impl Into<String>) -> PyErr {
+    PyValueError::new_err(msg.into())
+}
+
+/// Runs `f` and turns a Rust panic into a RuntimeError, so that no panic ever crosses into Python.
+/// The cores are written not to panic; this is the backstop.
+pub(crate) fn guard<T>(f: impl FnOnce() -> PyResult<T>) -> PyResult<T> {
+    match catch_unwind(AssertUnwindSafe(f)) {
+        Ok(r) => r,
+        Err(payload) => {
+            let what = payload
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| payload.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "unknown panic".to_string());
+            Err(PyRuntimeError::new_err(format!("internal error in nscbf native code: {what}")))
+        }
+    }
+}
+
+impl From<ModelErrorWrap> for PyErr {
+    fn from(e: ModelErrorWrap) -> Self {
+        ModelError::new_err(e.0.to_string())
+    }
+}
+
+/// Newtype so that `?` converts a core model error into the Python `ModelError`.
+pub(crate) struct ModelErrorWrap(pub nscbf_model::ModelError);
+
+impl From<nscbf_model::ModelError> for ModelErrorWrap {
+    fn from(e: nscbf_model::ModelError) -> Self {
+        Self(e)
+    }
+}

@@ -1,0 +1,113 @@
+"""Typed stub for the native module built from crates/nscbf-py (pyo3).
+
+Arrays are float64 numpy arrays. Every function checks shapes and finiteness of its inputs and raises
+ValueError naming the argument; a Rust panic never reaches Python (it becomes RuntimeError).
+Quaternions are [w, x, y, z].
+"""
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+__version__: str
+
+class ModelError(ValueError):
+    """A URDF that cannot be loaded or fails validation; the message names the file and the link/joint."""
+
+class RobotModel:
+    @staticmethod
+    def from_urdf(path: str, tip: str = "panda_link8") -> RobotModel: ...
+    @property
+    def tip(self) -> str: ...
+    @property
+    def link_names(self) -> list[str]:
+        """Every frame of the chain, root first (panda_link0 ... panda_hand_tcp)."""
+    @property
+    def joint_names(self) -> list[str]: ...
+    @property
+    def q_min(self) -> F64: ...
+    @property
+    def q_max(self) -> F64: ...
+    @property
+    def q_mid(self) -> F64: ...
+    @property
+    def qd_max(self) -> F64: ...
+    @property
+    def tau_max(self) -> F64: ...
+    def capsules(self) -> list[dict[str, Any]]:
+        """One dict per capsule: name, link (frame name), a (3,), b (3,) segment ends in the link frame, radius."""
+    def pose(self, q: F64) -> F64:
+        """4x4 world pose of the tip frame."""
+    def frame_pose(self, q: F64, frame: str) -> F64:
+        """4x4 world pose of a named frame."""
+    def link_poses(self, q: F64) -> F64:
+        """(len(link_names), 4, 4) world poses of every frame."""
+    def jacobian(self, q: F64) -> F64:
+        """6x7 geometric Jacobian of the tip, world frame, linear rows first."""
+    def frame_jacobian(self, q: F64, frame: str) -> F64: ...
+    def point_jacobian(self, q: F64, frame: str, point: F64) -> F64:
+        """3x7 Jacobian of the world point `point` held fixed on `frame`."""
+    def jdot_qd(self, q: F64, qd: F64) -> F64:
+        """(6,) Jdot*qd of the tip (classical linear acceleration of its origin; angular)."""
+    def point_jdot_qd(self, q: F64, qd: F64, frame: str, point: F64) -> F64: ...
+    def mass_matrix(self, q: F64) -> F64: ...
+    def coriolis_matrix(self, q: F64, qd: F64) -> F64: ...
+    def gravity(self, q: F64) -> F64: ...
+    def null_space(self, q: F64) -> tuple[F64, F64]:
+        """(Z, N): unit null-space row of the tip Jacobian (sign fixed by the 6x6 minors) and N = (Z M Z^T)^-1 Z M."""
+    def solve_q_desired(self, pose: F64, q_init: F64) -> F64:
+        """q_D of the paper's (16): the configuration nearest q_mid whose tip pose is `pose` (4x4)."""
+    def capsule_distances(self, q: F64, points: F64) -> dict[str, F64]:
+        """For points (k,3): closest points rho (n_caps,k,3) on each capsule segment, d (n_caps,k) point-to-segment
+        distances, and J (n_caps,k,3,7) the Jacobians of rho held fixed on the link."""
+
+class Controller:
+    def __init__(self, model: RobotModel, settings: dict[str, Any], dt: float = 0.001) -> None:
+        """settings: the scenario's [controller] table (nested [controller.safety]); unknown keys, wrong types and
+        impossible values raise ValueError naming the key (e.g. 'controller.safety.a_br: must be > 0')."""
+    def reset(self, q: F64) -> None: ...
+    def step(
+        self,
+        t: float,
+        q: F64,
+        qd: F64,
+        ref_position: F64,
+        ref_quat: F64,
+        ref_linear_velocity: F64,
+        ref_angular_velocity: F64,
+        obstacles: F64,
+    ) -> F64:
+        """One control tick. obstacles: (k,7) rows [x, y, z, vx, vy, vz, radius], k may be 0.
+        Returns the commanded joint torque (7,) including gravity, saturated and rate-limited, always finite."""
+    def telemetry(self) -> dict[str, Any]:
+        """The last tick's signals: tau (7,), task_error (6,), z_dq, v_n, k_n, d_n, dk_n, dd_n, q_d (7,),
+        q_mid_dist, tank, alpha, qp_status, qp_active, infeasible, h (n_caps,), d (n_caps,), h_min, ..."""
+    @property
+    def variant(self) -> str: ...
+
+class Recorder:
+    def __init__(self, path: str, model: RobotModel, metadata: dict[str, dict[str, str]]) -> None: ...
+    def record_tick(
+        self,
+        t: float,
+        controller: Controller,
+        q: F64,
+        qd: F64,
+        obstacles: F64,
+        ref_position: F64,
+        ref_quat: F64,
+        visuals: bool,
+    ) -> None:
+        """Writes /joint_states, /controller, /safety from the controller's last tick; with visuals also /tf and
+        /scene (link capsules, head spheres, end-effector reference, head-to-closest-point lines)."""
+    def register_json_channel(self, topic: str, schema_name: str, json_schema: str) -> None:
+        """Declares an extra JSON channel (e.g. /truth) with its JSON schema; once per topic."""
+    def log_json(self, topic: str, t: float, json: str) -> None:
+        """A message on a JSON channel declared with register_json_channel."""
+    def log(self, t: float, level: str, message: str) -> None:
+        """/log entry; level in {debug, info, warning, error}."""
+    def flush(self) -> None: ...
+    def close(self) -> None: ...
