@@ -22,7 +22,7 @@ build: $(VENV)/.deps
 	$(VENV)/bin/maturin develop --release --quiet
 
 run: setup
-	$(VENV)/bin/nscbf run $(SCENARIO) --variant all --out $(OUT)
+	$(VENV)/bin/nscbf run $(SCENARIO) --out $(OUT)
 
 test: setup test-rs test-py
 

@@ -60,9 +60,15 @@ class RobotModel:
         """(Z, N): unit null-space row of the tip Jacobian (sign fixed by the 6x6 minors) and N = (Z M Z^T)^-1 Z M."""
     def solve_q_desired(self, pose: F64, q_init: F64) -> F64:
         """q_D of the paper's (16): the configuration nearest q_mid whose tip pose is `pose` (4x4)."""
-    def capsule_distances(self, q: F64, points: F64) -> dict[str, F64]:
-        """For points (k,3): closest points rho (n_caps,k,3) on each capsule segment, d (n_caps,k) point-to-segment
-        distances, and J (n_caps,k,3,7) the Jacobians of rho held fixed on the link."""
+
+def capsule_distances(model: RobotModel, q: F64, points: F64) -> dict[str, F64]:
+    """For obstacle points (k,3): closest points "rho" (n_caps,k,3) on each capsule's segment, "d" (n_caps,k)
+    point-to-segment distances, "n" (n_caps,k,3) unit directions rho - p, and "J" (n_caps,k,3,7) the Jacobians of
+    rho held fixed on the capsule's link. Capsule order is model.capsules()."""
+
+def barrier_rows(controller: Controller) -> dict[str, F64]:
+    """The last tick's barrier rows in torque space and in z: A_bf (rows,7), b_bf (rows,), A_z (rows,2), b_z (rows,),
+    plus h (rows,), d (rows,), dd (rows,) the predicted d/dt of h for the applied torque is A_bf.u <= b_bf's LHS."""
 
 class Controller:
     def __init__(self, model: RobotModel, settings: dict[str, Any], dt: float = 0.001) -> None:

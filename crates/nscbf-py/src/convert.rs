@@ -2,7 +2,7 @@
 //! finiteness, and a failure is a ValueError naming the argument.
 
 use nalgebra::{Matrix4, SMatrix, SVector, Vector3};
-use numpy::{PyArray1, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods, ToPyArray};
+use numpy::{PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods, ToPyArray};
 use pyo3::prelude::*;
 
 use crate::error::value_error;
