@@ -1,1 +1,555 @@
-//! placeholder
+//! nscbf-record: one episode to one MCAP file, written through the Foxglove SDK.
+//!
+//! Channels: `/tf` (`foxglove.FrameTransforms`), `/scene` (`foxglove.SceneUpdate`), `/log`
+//! (`foxglove.Log`), all protobuf, plus JSON channels (message encoding `json`, schema encoding
+//! `jsonschema`) that the caller declares with [`Recorder::register_json`]. Every time is simulation time in
+//! seconds; it becomes both the MCAP log (and publish) time and the message's own timestamp, in
+//! nanoseconds. The crate knows nothing of the controller.
+//!
+//! A killed process leaves a file without summary and footer. Chunks are small (128 KiB uncompressed by
+//! default), and each is written whole to the file as soon as it is complete (nothing is held in a
+//! buffer of the process), so a linear-scan reader recovers every message but those of the chunk being
+//! filled, and everything up to the last [`Recorder::flush`].
+//!
+//! ```no_run
+//! use nscbf_record::{LogLevel, Metadata, Recorder};
+//! let mut metadata = Metadata::new();
+//! metadata.entry("scenario".into()).or_default().insert("seed".into(), "7".into());
+//! let mut rec = Recorder::create("episode.mcap", &metadata)?;
+//! rec.register_json("/truth", "nscbf.Truth", r#"{"type": "object"}"#)?;
+//! rec.log_json("/truth", 0.001, r#"{"h_min": 0.3}"#)?;
+//! rec.log(0.001, LogLevel::Info, "nscbf", "episode started")?;
+//! rec.finish()?;
+//! # Ok::<(), nscbf_record::RecordError>(())
+//! ```
+
+mod error;
+mod scene;
+mod sink;
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::sync::Arc;
+
+use foxglove::messages::{
+    FrameTransform, FrameTransforms, Log, SceneUpdate, Timestamp, Vector3 as FgVector3,
+};
+use foxglove::{
+    Channel, Context, McapCompression, McapWriteOptions, McapWriterHandle, RawChannel, Schema,
+};
+use nalgebra::Isometry3;
+use serde::Serialize;
+
+pub use error::RecordError;
+pub use scene::{barrier_color, CapsuleVisual, Clearance, SceneState, Sphere, WORLD_FRAME};
+use scene::{first_non_finite, quaternion, SceneMessage};
+use sink::SharedFile;
+
+/// MCAP metadata records: record name -> key/value map (e.g. "scenario" -> {file, name, toml, seed}).
+pub type Metadata = BTreeMap<String, BTreeMap<String, String>>;
+
+/// Topic of the frame transforms.
+pub const TF_TOPIC: &str = "/tf";
+/// Topic of the 3D scene.
+pub const SCENE_TOPIC: &str = "/scene";
+/// Topic of the log entries.
+pub const LOG_TOPIC: &str = "/log";
+
+/// Chunk compression.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Compression {
+    /// Zstandard (the default): best ratio.
+    Zstd,
+    /// LZ4: faster, larger.
+    Lz4,
+    /// No compression.
+    None,
+}
+
+/// How the file is written. `RecordOptions::default()` suits a 1 kHz episode.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RecordOptions {
+    /// Target uncompressed chunk size (bytes, > 0). A killed run loses at most the chunk being filled.
+    pub chunk_size: u64,
+    /// Chunk compression.
+    pub compression: Compression,
+    /// Barrier value at and above which a clearance line is fully green (> 0; m/s for the paper's h).
+    pub h_green: f64,
+}
+
+impl Default for RecordOptions {
+    fn default() -> Self {
+        Self {
+            chunk_size: 128 * 1024,
+            compression: Compression::Zstd,
+            h_green: 0.5,
+        }
+    }
+}
+
+/// Severity of a `/log` entry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LogLevel {
+    /// Debug.
+    Debug,
+    /// Info.
+    Info,
+    /// Warning.
+    Warning,
+    /// Error.
+    Error,
+    /// Fatal.
+    Fatal,
+}
+
+impl FromStr for LogLevel {
+    type Err = RecordError;
+
+    /// Parses "debug", "info", "warning", "error" or "fatal".
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "debug" => Ok(Self::Debug),
+            "info" => Ok(Self::Info),
+            "warning" => Ok(Self::Warning),
+            "error" => Ok(Self::Error),
+            "fatal" => Ok(Self::Fatal),
+            _ => Err(RecordError::UnknownLevel {
+                level: s.to_string(),
+            }),
+        }
+    }
+}
+
+impl LogLevel {
+    fn proto(self) -> foxglove::messages::log::Level {
+        use foxglove::messages::log::Level;
+        match self {
+            Self::Debug => Level::Debug,
+            Self::Info => Level::Info,
+            Self::Warning => Level::Warning,
+            Self::Error => Level::Error,
+            Self::Fatal => Level::Fatal,
+        }
+    }
+}
+
+/// One transform for `/tf`: the pose of frame `child` in frame `parent`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FramePose<'a> {
+    /// Parent frame name.
+    pub parent: &'a str,
+    /// Child frame name.
+    pub child: &'a str,
+    /// Pose of the child in the parent (translation in m).
+    pub pose: Isometry3<f64>,
+}
+
+/// JSON schema of [`JointStates`] (for a channel registered with [`Recorder::register_json`]).
+pub const JOINT_STATES_SCHEMA: &str = r#"{
+  "title": "nscbf.JointStates",
+  "description": "Joint positions, velocities and commanded torques, one entry per joint in name order.",
+  "type": "object",
+  "properties": {
+    "name": {"type": "array", "items": {"type": "string"}, "description": "joint names"},
+    "position": {"type": "array", "items": {"type": "number"}, "description": "rad"},
+    "velocity": {"type": "array", "items": {"type": "number"}, "description": "rad/s"},
+    "effort": {"type": "array", "items": {"type": "number"}, "description": "commanded torque, Nm"}
+  },
+  "required": ["name", "position", "velocity", "effort"],
+  "additionalProperties": false
+}"#;
+
+/// A `/joint_states` message (JSON), schema [`JOINT_STATES_SCHEMA`].
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct JointStates<'a> {
+    /// Joint names.
+    pub name: &'a [String],
+    /// Positions (rad).
+    pub position: &'a [f64],
+    /// Velocities (rad/s).
+    pub velocity: &'a [f64],
+    /// Efforts: the commanded torques (Nm).
+    pub effort: &'a [f64],
+}
+
+type Writer = McapWriterHandle<SharedFile>;
+
+/// An open recording. Finish it with [`Recorder::finish`] to see any error; dropping it finishes too.
+pub struct Recorder {
+    path: PathBuf,
+    // Order matters for Drop: the writer is finished (explicitly) before the context goes.
+    writer: Option<Writer>,
+    file: SharedFile,
+    context: Arc<Context>,
+    tf: Channel<FrameTransforms>,
+    scene: Channel<SceneUpdate>,
+    log: Channel<Log>,
+    json: HashMap<String, Arc<RawChannel>>,
+    // Messages reused from call to call so that a steady-state tick allocates (almost) nothing.
+    tf_msg: FrameTransforms,
+    scene_msg: SceneMessage,
+    log_msg: Log,
+    json_buf: Vec<u8>,
+}
+
+impl std::fmt::Debug for Recorder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Recorder")
+            .field("path", &self.path)
+            .field("open", &self.writer.is_some())
+            .finish_non_exhaustive()
+    }
+}
+
+impl Recorder {
+    /// Creates (or truncates) the MCAP file at `path` with default options and writes `metadata`.
+    /// Empty key/value maps are skipped (MCAP readers ignore them anyway).
+    pub fn create(path: impl AsRef<Path>, metadata: &Metadata) -> Result<Self, RecordError> {
+        Self::create_with_options(path, metadata, RecordOptions::default())
+    }
+
+    /// [`Recorder::create`] with explicit options.
+    pub fn create_with_options(
+        path: impl AsRef<Path>,
+        metadata: &Metadata,
+        options: RecordOptions,
+    ) -> Result<Self, RecordError> {
+        let path = path.as_ref().to_path_buf();
+        if options.chunk_size == 0 {
+            return Err(RecordError::InvalidOptions {
+                path,
+                message: "chunk_size must be > 0".into(),
+            });
+        }
+        if !(options.h_green.is_finite() && options.h_green > 0.0) {
+            let message = format!("h_green must be finite and > 0, got {}", options.h_green);
+            return Err(RecordError::InvalidOptions { path, message });
+        }
+        let file = File::create(&path).map_err(|source| RecordError::Create {
+            path: path.clone(),
+            source,
+        })?;
+        let file = SharedFile::new(file);
+        let compression = match options.compression {
+            Compression::Zstd => Some(McapCompression::Zstd),
+            Compression::Lz4 => Some(McapCompression::Lz4),
+            Compression::None => None,
+        };
+        let write_options = McapWriteOptions::new()
+            .compression(compression)
+            .chunk_size(Some(options.chunk_size))
+            // Chunks are compressed in memory and written whole, never half-written in place with a
+            // length patched in later: what is on disk is always a prefix of complete records.
+            .disable_seeking(true)
+            // Compress on the calling thread: no worker threads on a shared machine.
+            .compression_threads(0)
+            .profile("nscbf");
+        let context = Context::new();
+        let writer = context
+            .mcap_writer_with_options(write_options)
+            .create(file.clone())
+            .map_err(|e| RecordError::Write {
+                path: path.clone(),
+                message: e.to_string(),
+            })?;
+        let tf = context.channel_builder(TF_TOPIC).build::<FrameTransforms>();
+        let scene = context.channel_builder(SCENE_TOPIC).build::<SceneUpdate>();
+        let log = context.channel_builder(LOG_TOPIC).build::<Log>();
+        let mut rec = Self {
+            path,
+            writer: Some(writer),
+            file,
+            context,
+            tf,
+            scene,
+            log,
+            json: HashMap::new(),
+            tf_msg: FrameTransforms::default(),
+            scene_msg: SceneMessage::new(options.h_green),
+            log_msg: Log::default(),
+            json_buf: Vec::with_capacity(4096),
+        };
+        for (name, map) in metadata {
+            rec.write_metadata(name, map)?;
+        }
+        rec.check()?; // the header is on disk even if nothing else ever is
+        Ok(rec)
+    }
+
+    /// The file being written.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Writes one MCAP metadata record (e.g. results known only at the end of the episode).
+    pub fn write_metadata(
+        &mut self,
+        name: &str,
+        map: &BTreeMap<String, String>,
+    ) -> Result<(), RecordError> {
+        let writer = self.writer()?;
+        let r = writer.write_metadata(name, map.clone());
+        r.map_err(|e| self.write_error(e.to_string()))?;
+        self.check()
+    }
+
+    /// Declares the robot's capsules, drawn on every later `/scene` message as entities
+    /// `capsule/<name>` in their link frames. Replaces any earlier set.
+    pub fn set_capsules(&mut self, capsules: &[CapsuleVisual]) -> Result<(), RecordError> {
+        for c in capsules {
+            if !(c.a.iter().chain(c.b.iter()).all(|x| x.is_finite()) && c.radius.is_finite()) {
+                return Err(self.non_finite(SCENE_TOPIC, format!("capsule {}", c.name)));
+            }
+        }
+        self.scene_msg.set_capsules(capsules);
+        Ok(())
+    }
+
+    /// Writes one `/tf` message with every given transform, stamped `t` (s).
+    pub fn log_transforms<'a>(
+        &mut self,
+        t: f64,
+        frames: impl IntoIterator<Item = FramePose<'a>>,
+    ) -> Result<(), RecordError> {
+        let ns = self.nanos(TF_TOPIC, t)?;
+        let stamp = Some(timestamp(ns));
+        let mut n = 0;
+        for f in frames {
+            let (p, r) = (&f.pose.translation.vector, &f.pose.rotation);
+            if !(p.iter().all(|x| x.is_finite()) && r.coords.iter().all(|x| x.is_finite())) {
+                return Err(
+                    self.non_finite(TF_TOPIC, format!("transform {} -> {}", f.parent, f.child))
+                );
+            }
+            if n == self.tf_msg.transforms.len() {
+                self.tf_msg.transforms.push(FrameTransform::default());
+            }
+            let Some(m) = self.tf_msg.transforms.get_mut(n) else {
+                break;
+            };
+            // clear + push_str keeps the strings' buffers: no allocation after the first message.
+            m.parent_frame_id.clear();
+            m.parent_frame_id.push_str(f.parent);
+            m.child_frame_id.clear();
+            m.child_frame_id.push_str(f.child);
+            m.timestamp = stamp;
+            m.translation = Some(FgVector3 {
+                x: p.x,
+                y: p.y,
+                z: p.z,
+            });
+            m.rotation = Some(quaternion(r));
+            n += 1;
+        }
+        self.tf_msg.transforms.truncate(n);
+        self.writer()?;
+        self.tf.log_with_time(&self.tf_msg, ns);
+        self.check()
+    }
+
+    /// Writes one `/scene` message: the capsules from [`Recorder::set_capsules`] plus `state`, stamped `t` (s).
+    pub fn log_scene(&mut self, t: f64, state: &SceneState<'_>) -> Result<(), RecordError> {
+        let ns = self.nanos(SCENE_TOPIC, t)?;
+        if let Some(what) = first_non_finite(state) {
+            return Err(self.non_finite(SCENE_TOPIC, what));
+        }
+        self.scene_msg.update(timestamp(ns), state);
+        self.writer()?;
+        self.scene.log_with_time(&self.scene_msg.update, ns);
+        self.check()
+    }
+
+    /// Writes one `/log` entry at `t` (s); `name` is the emitting component (e.g. "nscbf.safety").
+    pub fn log(
+        &mut self,
+        t: f64,
+        level: LogLevel,
+        name: &str,
+        message: &str,
+    ) -> Result<(), RecordError> {
+        let ns = self.nanos(LOG_TOPIC, t)?;
+        let m = &mut self.log_msg;
+        m.timestamp = Some(timestamp(ns));
+        m.level = level.proto() as i32;
+        m.name.clear();
+        m.name.push_str(name);
+        m.message.clear();
+        m.message.push_str(message);
+        self.writer()?;
+        self.log.log_with_time(&self.log_msg, ns);
+        self.check()
+    }
+
+    /// Declares a JSON channel on `topic` whose messages follow `json_schema` (a JSON Schema document,
+    /// which must parse as JSON). Once per topic; the built-in topics are taken.
+    pub fn register_json(
+        &mut self,
+        topic: &str,
+        schema_name: &str,
+        json_schema: &str,
+    ) -> Result<(), RecordError> {
+        self.writer()?;
+        if self.json.contains_key(topic) || [TF_TOPIC, SCENE_TOPIC, LOG_TOPIC].contains(&topic) {
+            return Err(RecordError::DuplicateTopic {
+                path: self.path.clone(),
+                topic: topic.to_string(),
+            });
+        }
+        serde_json::from_str::<serde::de::IgnoredAny>(json_schema)
+            .map_err(|source| self.json_error(topic, "schema", source))?;
+        let channel = self
+            .context
+            .channel_builder(topic)
+            .message_encoding("json")
+            .schema(Schema::new(
+                schema_name,
+                "jsonschema",
+                json_schema.as_bytes().to_vec(),
+            ))
+            .build_raw()
+            .map_err(|e| self.write_error(format!("{topic}: {e}")))?;
+        self.json.insert(topic.to_string(), channel);
+        Ok(())
+    }
+
+    /// Writes `json` (one JSON document, checked to parse) on a registered JSON channel at `t` (s).
+    /// The document's own time fields, if any, are the caller's.
+    pub fn log_json(&mut self, topic: &str, t: f64, json: &str) -> Result<(), RecordError> {
+        serde_json::from_str::<serde::de::IgnoredAny>(json)
+            .map_err(|source| self.json_error(topic, "message", source))?;
+        self.log_json_bytes(topic, t, json.as_bytes())
+    }
+
+    /// Serializes `value` to JSON (into a reused buffer) and writes it like [`Recorder::log_json`].
+    pub fn log_json_value<T: Serialize + ?Sized>(
+        &mut self,
+        topic: &str,
+        t: f64,
+        value: &T,
+    ) -> Result<(), RecordError> {
+        let mut buf = std::mem::take(&mut self.json_buf);
+        buf.clear();
+        let r = serde_json::to_writer(&mut buf, value)
+            .map_err(|source| self.json_error(topic, "message", source))
+            .and_then(|()| self.log_json_bytes(topic, t, &buf));
+        self.json_buf = buf;
+        r
+    }
+
+    fn log_json_bytes(&mut self, topic: &str, t: f64, bytes: &[u8]) -> Result<(), RecordError> {
+        let ns = self.nanos(topic, t)?;
+        self.writer()?;
+        let Some(channel) = self.json.get(topic) else {
+            return Err(RecordError::UnknownTopic {
+                path: self.path.clone(),
+                topic: topic.to_string(),
+            });
+        };
+        channel.log_with_meta(bytes, foxglove::PartialMetadata::with_log_time(ns));
+        self.check()
+    }
+
+    /// Closes the current chunk and flushes it to the file: everything written so far survives a kill.
+    /// Costs some compression ratio if called very often.
+    pub fn flush(&mut self) -> Result<(), RecordError> {
+        let writer = self.writer()?;
+        let r = writer.flush();
+        r.map_err(|e| self.write_error(e.to_string()))?;
+        self.check()
+    }
+
+    /// Writes the summary and footer and closes the file.
+    pub fn finish(mut self) -> Result<(), RecordError> {
+        self.close()
+    }
+
+    fn close(&mut self) -> Result<(), RecordError> {
+        let Some(writer) = self.writer.take() else {
+            return Ok(());
+        };
+        match writer.close() {
+            Ok(mut file) => {
+                use std::io::Write;
+                file.flush().map_err(|e| self.write_error(e.to_string()))?;
+                self.check()
+            }
+            Err(e) => Err(self.write_error(e.to_string())),
+        }
+    }
+
+    fn writer(&self) -> Result<&Writer, RecordError> {
+        self.writer.as_ref().ok_or_else(|| RecordError::Finished {
+            path: self.path.clone(),
+        })
+    }
+
+    /// Puts every chunk the writer completed into the file, and reports the first write error.
+    fn check(&self) -> Result<(), RecordError> {
+        self.file
+            .drain()
+            .map_err(|message| self.write_error(message))
+    }
+
+    fn write_error(&self, message: String) -> RecordError {
+        RecordError::Write {
+            path: self.path.clone(),
+            message,
+        }
+    }
+
+    fn json_error(
+        &self,
+        topic: &str,
+        what: &'static str,
+        source: serde_json::Error,
+    ) -> RecordError {
+        RecordError::Json {
+            path: self.path.clone(),
+            topic: topic.to_string(),
+            what,
+            source,
+        }
+    }
+
+    fn non_finite(&self, topic: &str, what: String) -> RecordError {
+        RecordError::NonFinite {
+            path: self.path.clone(),
+            topic: topic.to_string(),
+            what,
+        }
+    }
+
+    fn nanos(&self, topic: &str, t: f64) -> Result<u64, RecordError> {
+        seconds_to_nanos(t).ok_or_else(|| RecordError::InvalidTime {
+            path: self.path.clone(),
+            topic: topic.to_string(),
+            t,
+        })
+    }
+}
+
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        // Errors cannot be reported from drop; call finish() to see them.
+        let _ = self.close();
+    }
+}
+
+/// Simulation time (s) to nanoseconds, rounded to the nearest; `None` unless finite and in [0, 2^32) s
+/// (the range of a Foxglove timestamp's seconds).
+pub fn seconds_to_nanos(t: f64) -> Option<u64> {
+    if t.is_finite() && (0.0..=f64::from(u32::MAX)).contains(&t) {
+        // In range: t * 1e9 < 4.3e18 < u64::MAX, so the cast is exact up to f64 rounding.
+        Some((t * 1e9).round() as u64)
+    } else {
+        None
+    }
+}
+
+fn timestamp(ns: u64) -> Timestamp {
+    let sec = u32::try_from(ns / 1_000_000_000).unwrap_or(u32::MAX);
+    // ns % 1e9 < 1e9 always fits; new_checked only fails on a carry, which cannot happen here.
+    Timestamp::new_checked(sec, (ns % 1_000_000_000) as u32).unwrap_or(Timestamp::MAX)
+}

@@ -1,0 +1,375 @@
+//! `/scene`: the robot's capsules in their link frames, obstacle spheres, the end-effector reference
+//! and the obstacle-to-closest-point lines coloured by their barrier value, as one Foxglove
+//! `SceneUpdate` that is rebuilt in place every time (entity ids are stable, so Foxglove replaces the
+//! entities instead of piling them up).
+
+use foxglove::messages::{
+    line_primitive, ArrowPrimitive, Color, CylinderPrimitive, LinePrimitive, Point3, Pose,
+    Quaternion, SceneEntity, SceneUpdate, SpherePrimitive, Timestamp, Vector3 as FgVector3,
+};
+use nalgebra::{Isometry3, UnitQuaternion, Vector3};
+
+/// The frame of everything that is not attached to a link.
+pub const WORLD_FRAME: &str = "world";
+
+/// A capsule of the robot: the segment a-b swept by a sphere of `radius`, fixed in the link frame `frame`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CapsuleVisual {
+    /// Entity id suffix (the capsule's name); the entity is `capsule/<name>`.
+    pub name: String,
+    /// The link frame the capsule is fixed in (a frame published on `/tf`).
+    pub frame: String,
+    /// Segment start in the link frame (m).
+    pub a: Vector3<f64>,
+    /// Segment end in the link frame (m).
+    pub b: Vector3<f64>,
+    /// Radius (m).
+    pub radius: f64,
+}
+
+/// A sphere in the world frame, e.g. an obstacle point with its radius.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sphere {
+    /// Centre in the world frame (m).
+    pub center: Vector3<f64>,
+    /// Radius (m).
+    pub radius: f64,
+}
+
+/// The segment from an obstacle point to the closest point of a capsule, with the pair's barrier value.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Clearance {
+    /// Obstacle point in the world frame (m).
+    pub from: Vector3<f64>,
+    /// Closest point on the capsule's segment in the world frame (m).
+    pub to: Vector3<f64>,
+    /// Barrier value h of the pair (m/s for the paper's (31)); sets the line's colour.
+    pub h: f64,
+}
+
+/// The moving parts of the scene at one instant, all in the world frame.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SceneState<'a> {
+    /// Obstacle spheres (the operator's head); may be empty.
+    pub obstacles: &'a [Sphere],
+    /// End-effector reference pose, drawn as an RGB (x, y, z) axis triad; `None` draws nothing.
+    pub reference: Option<&'a Isometry3<f64>>,
+    /// Obstacle-to-closest-point lines coloured by h; may be empty.
+    pub clearances: &'a [Clearance],
+}
+
+/// Colour of a barrier value h: red for h < 0 (outside the safe set), yellow at h = 0 fading linearly to
+/// green at h >= `h_green`, grey for a non-finite h. Returned as RGBA in [0, 1].
+pub fn barrier_color(h: f64, h_green: f64) -> [f64; 4] {
+    if !h.is_finite() {
+        return [0.5, 0.5, 0.5, 1.0];
+    }
+    if h < 0.0 {
+        return [1.0, 0.0, 0.0, 1.0];
+    }
+    let s = (h / h_green).min(1.0);
+    [1.0 - s, 1.0 - 0.2 * s, 0.0, 1.0]
+}
+
+const CAPSULE_COLOR: [f64; 4] = [0.7, 0.72, 0.78, 0.45];
+const OBSTACLE_COLOR: [f64; 4] = [1.0, 0.62, 0.45, 0.7];
+const REFERENCE_COLOR: [f64; 4] = [1.0, 1.0, 1.0, 0.9];
+const AXIS_COLORS: [[f64; 4]; 3] = [
+    [1.0, 0.0, 0.0, 1.0],
+    [0.0, 0.8, 0.0, 1.0],
+    [0.0, 0.3, 1.0, 1.0],
+];
+const AXIS_LENGTH: f64 = 0.1;
+const REFERENCE_SPHERE_DIAMETER: f64 = 0.015;
+const LINE_THICKNESS: f64 = 0.004;
+
+fn color(c: [f64; 4]) -> Option<Color> {
+    Some(Color {
+        r: c[0],
+        g: c[1],
+        b: c[2],
+        a: c[3],
+    })
+}
+
+fn vector(v: &Vector3<f64>) -> FgVector3 {
+    FgVector3 {
+        x: v.x,
+        y: v.y,
+        z: v.z,
+    }
+}
+
+fn point(v: &Vector3<f64>) -> Point3 {
+    Point3 {
+        x: v.x,
+        y: v.y,
+        z: v.z,
+    }
+}
+
+/// Foxglove's quaternion order is x, y, z, w.
+pub(crate) fn quaternion(q: &UnitQuaternion<f64>) -> Quaternion {
+    Quaternion {
+        x: q.i,
+        y: q.j,
+        z: q.k,
+        w: q.w,
+    }
+}
+
+fn pose(position: &Vector3<f64>, orientation: &UnitQuaternion<f64>) -> Option<Pose> {
+    Some(Pose {
+        position: Some(vector(position)),
+        orientation: Some(quaternion(orientation)),
+    })
+}
+
+fn diameter(d: f64) -> Option<FgVector3> {
+    Some(FgVector3 { x: d, y: d, z: d })
+}
+
+/// The rotation taking +z onto `dir` (cylinders are drawn along their z axis).
+fn z_onto(dir: &Vector3<f64>) -> UnitQuaternion<f64> {
+    UnitQuaternion::rotation_between(&Vector3::z(), dir)
+        // None: dir is zero or points along -z; a half turn about x handles the latter, and a zero
+        // segment draws no cylinder anyway.
+        .unwrap_or_else(|| {
+            if dir.z < 0.0 {
+                UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
+            } else {
+                UnitQuaternion::identity()
+            }
+        })
+}
+
+fn entity(id: String, frame: &str) -> SceneEntity {
+    // Lifetime 0 (kept until replaced) and frame-locked: every message carries every entity.
+    SceneEntity {
+        id,
+        frame_id: frame.to_string(),
+        frame_locked: true,
+        ..Default::default()
+    }
+}
+
+fn capsule_entity(c: &CapsuleVisual) -> SceneEntity {
+    let mut e = entity(format!("capsule/{}", c.name), &c.frame);
+    let d = c.b - c.a;
+    let length = d.norm();
+    if length > 0.0 {
+        e.cylinders.push(CylinderPrimitive {
+            pose: pose(&((c.a + c.b) * 0.5), &z_onto(&d)),
+            size: Some(FgVector3 {
+                x: 2.0 * c.radius,
+                y: 2.0 * c.radius,
+                z: length,
+            }),
+            bottom_scale: 1.0,
+            top_scale: 1.0,
+            color: color(CAPSULE_COLOR),
+        });
+    }
+    for end in [&c.a, &c.b] {
+        e.spheres.push(SpherePrimitive {
+            pose: pose(end, &UnitQuaternion::identity()),
+            size: diameter(2.0 * c.radius),
+            color: color(CAPSULE_COLOR),
+        });
+    }
+    e
+}
+
+/// The reusable `SceneUpdate`: capsule entities first (fixed), then obstacles, reference, clearances.
+#[derive(Debug)]
+pub(crate) struct SceneMessage {
+    pub(crate) update: SceneUpdate,
+    capsules: usize,
+    h_green: f64,
+}
+
+impl SceneMessage {
+    pub(crate) fn new(h_green: f64) -> Self {
+        let mut s = Self {
+            update: SceneUpdate::default(),
+            capsules: 0,
+            h_green,
+        };
+        s.set_capsules(&[]);
+        s
+    }
+
+    pub(crate) fn set_capsules(&mut self, capsules: &[CapsuleVisual]) {
+        let mut entities: Vec<SceneEntity> = capsules.iter().map(capsule_entity).collect();
+        entities.push(entity("obstacles".to_string(), WORLD_FRAME));
+        entities.push(entity("reference".to_string(), WORLD_FRAME));
+        let mut lines = entity("clearances".to_string(), WORLD_FRAME);
+        lines.lines.push(LinePrimitive {
+            r#type: line_primitive::Type::LineList as i32,
+            pose: pose(&Vector3::zeros(), &UnitQuaternion::identity()),
+            thickness: LINE_THICKNESS,
+            scale_invariant: false,
+            ..Default::default()
+        });
+        entities.push(lines);
+        self.update.entities = entities;
+        self.capsules = capsules.len();
+    }
+
+    /// Rewrites the moving parts in place (no allocation once the vectors have grown to size).
+    pub(crate) fn update(&mut self, stamp: Timestamp, state: &SceneState<'_>) {
+        let h_green = self.h_green;
+        for e in &mut self.update.entities {
+            e.timestamp = Some(stamp);
+        }
+        let [obstacles, reference, clearances] = match self.update.entities.get_mut(self.capsules..)
+        {
+            Some([o, r, c]) => [o, r, c],
+            _ => return, // unreachable: set_capsules always appends the three
+        };
+        obstacles.spheres.clear();
+        obstacles
+            .spheres
+            .extend(state.obstacles.iter().map(|s| SpherePrimitive {
+                pose: pose(&s.center, &UnitQuaternion::identity()),
+                size: diameter(2.0 * s.radius),
+                color: color(OBSTACLE_COLOR),
+            }));
+
+        reference.arrows.clear();
+        reference.spheres.clear();
+        if let Some(iso) = state.reference {
+            let r = iso.rotation;
+            let p = iso.translation.vector;
+            // Arrows point along their +x: rotate +x onto the reference's x, y and z axes.
+            let half = std::f64::consts::FRAC_PI_2;
+            let axes = [
+                r,
+                r * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), half),
+                r * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), -half),
+            ];
+            for (axis, c) in axes.iter().zip(AXIS_COLORS) {
+                reference.arrows.push(ArrowPrimitive {
+                    pose: pose(&p, axis),
+                    shaft_length: 0.8 * AXIS_LENGTH,
+                    shaft_diameter: 0.006,
+                    head_length: 0.2 * AXIS_LENGTH,
+                    head_diameter: 0.014,
+                    color: color(c),
+                });
+            }
+            reference.spheres.push(SpherePrimitive {
+                pose: pose(&p, &UnitQuaternion::identity()),
+                size: diameter(REFERENCE_SPHERE_DIAMETER),
+                color: color(REFERENCE_COLOR),
+            });
+        }
+
+        if let Some(line) = clearances.lines.first_mut() {
+            line.points.clear();
+            line.colors.clear();
+            for c in state.clearances {
+                let rgba = barrier_color(c.h, h_green);
+                line.points.push(point(&c.from));
+                line.points.push(point(&c.to));
+                line.colors.push(Color {
+                    r: rgba[0],
+                    g: rgba[1],
+                    b: rgba[2],
+                    a: rgba[3],
+                });
+                line.colors.push(Color {
+                    r: rgba[0],
+                    g: rgba[1],
+                    b: rgba[2],
+                    a: rgba[3],
+                });
+            }
+        }
+    }
+}
+
+/// Whether every value the scene state would put in the message is finite; names the first bad one.
+pub(crate) fn first_non_finite(state: &SceneState<'_>) -> Option<String> {
+    for (i, s) in state.obstacles.iter().enumerate() {
+        if !(s.center.iter().all(|x| x.is_finite()) && s.radius.is_finite()) {
+            return Some(format!("obstacle {i}"));
+        }
+    }
+    if let Some(r) = state.reference {
+        if !(r.translation.vector.iter().all(|x| x.is_finite())
+            && r.rotation.coords.iter().all(|x| x.is_finite()))
+        {
+            return Some("reference pose".to_string());
+        }
+    }
+    for (i, c) in state.clearances.iter().enumerate() {
+        if !(c.from.iter().all(|x| x.is_finite()) && c.to.iter().all(|x| x.is_finite())) {
+            return Some(format!("clearance {i}"));
+        }
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn color_map_is_red_below_zero_yellow_at_zero_green_above_scale() {
+        assert_eq!(barrier_color(-1e-9, 0.5), [1.0, 0.0, 0.0, 1.0]);
+        assert_eq!(barrier_color(0.0, 0.5), [1.0, 1.0, 0.0, 1.0]);
+        let mid = barrier_color(0.25, 0.5);
+        assert!((mid[0] - 0.5).abs() < 1e-12 && (mid[1] - 0.9).abs() < 1e-12 && mid[2] == 0.0);
+        assert_eq!(barrier_color(0.5, 0.5), [0.0, 0.8, 0.0, 1.0]);
+        assert_eq!(barrier_color(7.0, 0.5), [0.0, 0.8, 0.0, 1.0]);
+        assert_eq!(barrier_color(f64::NAN, 0.5), [0.5, 0.5, 0.5, 1.0]);
+    }
+
+    #[test]
+    fn z_onto_maps_z_onto_every_direction_including_minus_z() {
+        for dir in [
+            Vector3::new(1.0, 2.0, 3.0),
+            Vector3::new(0.0, 0.0, -2.0),
+            Vector3::new(0.0, 0.0, 1.0),
+            Vector3::new(-1.0, 0.0, 0.0),
+        ] {
+            let r = z_onto(&dir);
+            assert!(
+                (r * Vector3::z() - dir.normalize()).norm() < 1e-12,
+                "{dir:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn capsule_is_cylinder_between_the_ends_plus_two_spheres() {
+        let c = CapsuleVisual {
+            name: "l3".into(),
+            frame: "panda_link3".into(),
+            a: Vector3::new(0.0, 0.0, -0.1),
+            b: Vector3::new(0.1, 0.0, 0.1),
+            radius: 0.06,
+        };
+        let e = capsule_entity(&c);
+        assert_eq!(
+            (e.id.as_str(), e.frame_id.as_str()),
+            ("capsule/l3", "panda_link3")
+        );
+        let cyl = &e.cylinders[0];
+        let size = cyl.size.unwrap_or_default();
+        assert!((size.z - (c.b - c.a).norm()).abs() < 1e-12 && (size.x - 0.12).abs() < 1e-12);
+        let p = cyl.pose.unwrap_or_default();
+        let (pos, q) = (
+            p.position.unwrap_or_default(),
+            p.orientation.unwrap_or_default(),
+        );
+        let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
+        // The cylinder's end caps, centre -/+ half height along its z axis, are the segment ends.
+        let centre = Vector3::new(pos.x, pos.y, pos.z);
+        let half = q * Vector3::new(0.0, 0.0, size.z / 2.0);
+        assert!((centre - half - c.a).norm() < 1e-12 && (centre + half - c.b).norm() < 1e-12);
+        assert_eq!((cyl.bottom_scale, cyl.top_scale), (1.0, 1.0));
+        assert_eq!(e.spheres.len(), 2);
+    }
+}
