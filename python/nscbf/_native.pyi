@@ -56,10 +56,14 @@ class RobotModel:
     def mass_matrix(self, q: F64) -> F64: ...
     def coriolis_matrix(self, q: F64, qd: F64) -> F64: ...
     def gravity(self, q: F64) -> F64: ...
-    def null_space(self, q: F64) -> tuple[F64, F64]:
-        """(Z, N): unit null-space row of the tip Jacobian (sign fixed by the 6x6 minors) and N = (Z M Z^T)^-1 Z M."""
-    def solve_q_desired(self, pose: F64, q_init: F64) -> F64:
-        """q_D of the paper's (16): the configuration nearest q_mid whose tip pose is `pose` (4x4)."""
+
+def null_space(model: RobotModel, q: F64) -> tuple[F64, F64]:
+    """(Z, N) at q: the unit null-space row of the tip Jacobian (signed 6x6 minors, normalised) and
+    N = (Z M Z^T)^-1 Z M."""
+
+def solve_q_desired(model: RobotModel, pose: F64, q_init: F64) -> F64:
+    """q_D of the paper's (16): the configuration nearest q_mid whose tip pose is `pose` (4x4), solved from
+    q_init; ValueError if it does not converge or `pose` is not a rigid transform."""
 
 def capsule_distances(model: RobotModel, q: F64, points: F64) -> dict[str, F64]:
     """For obstacle points (k,3): closest points "rho" (n_caps,k,3) on each capsule's segment, "d" (n_caps,k)
@@ -74,7 +78,8 @@ class Controller:
     def __init__(self, model: RobotModel, settings: dict[str, Any], dt: float = 0.001) -> None:
         """settings: the scenario's [controller] table (nested [controller.safety]); unknown keys, wrong types and
         impossible values raise ValueError naming the key (e.g. 'controller.safety.a_br: must be > 0')."""
-    def reset(self, q: F64) -> None: ...
+    def reset(self, q: F64) -> None:
+        """Start of an episode at q (ValueError if q is not finite or J(q) is singular)."""
     def step(
         self,
         t: float,
@@ -95,7 +100,14 @@ class Controller:
     def variant(self) -> str: ...
 
 class Recorder:
+    """An MCAP recording of one episode. OSError when the file cannot be created or written; ValueError for
+    bad arguments and for use after close(). Usable as a context manager (closes on exit)."""
+
     def __init__(self, path: str, model: RobotModel, metadata: dict[str, dict[str, str]]) -> None: ...
+    @property
+    def path(self) -> str: ...
+    def __enter__(self) -> Recorder: ...
+    def __exit__(self, *exc: object) -> bool: ...
     def record_tick(
         self,
         t: float,
@@ -114,6 +126,6 @@ class Recorder:
     def log_json(self, topic: str, t: float, json: str) -> None:
         """A message on a JSON channel declared with register_json_channel."""
     def log(self, t: float, level: str, message: str) -> None:
-        """/log entry; level in {debug, info, warning, error}."""
+        """/log entry; level in {debug, info, warning, error, fatal}."""
     def flush(self) -> None: ...
     def close(self) -> None: ...

@@ -18,4 +18,4 @@ pub mod safety;
 pub use controller::{ControlInput, Controller, Obstacle, TaskReference};
 pub use error::{ControlError, SettingsError};
 pub use settings::{ControllerSettings, Variant};
-pub use telemetry::{NominalTelemetry, Telemetry};
+pub use telemetry::{NominalTelemetry, Telemetry, NOMINAL_TELEMETRY_SCHEMA};

@@ -1,7 +1,230 @@
-//! Bindings for this part of the core (owner fills in).
+//! `nscbf._native.Controller` over `nscbf_control::Controller`, plus the module functions `null_space` and
+//! `solve_q_desired` (standalone null space and q_D of (16) for a model).
 
+use nalgebra::{Isometry3, Matrix3, Quaternion, Rotation3, Translation3, UnitQuaternion};
+use numpy::{PyArray1, PyReadonlyArray1, PyReadonlyArray2};
+use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
+use pyo3::types::PyDict;
 
-pub(crate) fn register(_m: &Bound<'_, PyModule>) -> PyResult<()> {
+use nscbf_control::{ControlError, ControlInput, Controller, ControllerSettings, Obstacle, SettingsError, TaskReference};
+
+use crate::convert::{matrix, rows_into, to_py_vector, vector, vector3};
+use crate::error::{guard, value_error};
+use crate::model::PyRobotModel;
+
+/// A numpy float64 vector returned to Python.
+type Vector<'py> = Bound<'py, PyArray1<f64>>;
+
+/// Iterations allowed to the standalone q_D solve (no warm start from a previous tick).
+const STANDALONE_Q_D_ITERATIONS: usize = 200;
+
+/// The paper's controller (see the stub python/nscbf/_native.pyi).
+#[pyclass(name = "Controller", module = "nscbf._native")]
+pub(crate) struct PyController {
+    inner: Controller,
+    /// Obstacle rows of the last call, reused so that a step allocates nothing once warmed up.
+    rows: Vec<[f64; 7]>,
+    obstacles: Vec<Obstacle>,
+}
+
+impl PyController {
+    /// The core controller, for the recorder and safety bindings (telemetry, data, model).
+    pub(crate) fn inner(&self) -> &Controller {
+        &self.inner
+    }
+}
+
+#[pymethods]
+impl PyController {
+    /// `settings`: the scenario's [controller] table as a dict (nested [controller.safety]).
+    #[new]
+    #[pyo3(signature = (model, settings, dt = 0.001))]
+    fn new(py: Python<'_>, model: PyRef<'_, PyRobotModel>, settings: &Bound<'_, PyDict>, dt: f64) -> PyResult<Self> {
+        let json: String = py
+            .import("json")?
+            .call_method1("dumps", (settings,))
+            .map_err(|e| value_error(format!("controller: settings are not JSON-serialisable: {e}")))?
+            .extract()?;
+        let model = model.inner().clone();
+        guard(|| {
+            let settings = ControllerSettings::from_json(&json).map_err(settings_error)?;
+            let capacity = settings.max_obstacles();
+            let inner = Controller::new(model, settings, dt).map_err(control_error)?;
+            Ok(Self { inner, rows: Vec::with_capacity(capacity), obstacles: Vec::with_capacity(capacity) })
+        })
+    }
+
+    /// Start of an episode at configuration q (robot at rest).
+    fn reset(&mut self, q: PyReadonlyArray1<'_, f64>) -> PyResult<()> {
+        let q = vector::<7>("q", &q)?;
+        guard(|| self.inner.reset(&q).map_err(control_error))
+    }
+
+    /// One control tick; returns the commanded torque (7,) incl. gravity, limited, finite.
+    #[allow(clippy::too_many_arguments)]
+    #[pyo3(signature = (t, q, qd, ref_position, ref_quat, ref_linear_velocity, ref_angular_velocity, obstacles))]
+    fn step<'py>(
+        &mut self,
+        py: Python<'py>,
+        t: f64,
+        q: PyReadonlyArray1<'py, f64>,
+        qd: PyReadonlyArray1<'py, f64>,
+        ref_position: PyReadonlyArray1<'py, f64>,
+        ref_quat: PyReadonlyArray1<'py, f64>,
+        ref_linear_velocity: PyReadonlyArray1<'py, f64>,
+        ref_angular_velocity: PyReadonlyArray1<'py, f64>,
+        obstacles: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        if !t.is_finite() {
+            return Err(value_error(format!("t: must be finite, got {t}")));
+        }
+        let reference = TaskReference {
+            position: vector3("ref_position", &ref_position)?,
+            orientation: unit_quaternion("ref_quat", &ref_quat)?,
+            linear_velocity: vector3("ref_linear_velocity", &ref_linear_velocity)?,
+            angular_velocity: vector3("ref_angular_velocity", &ref_angular_velocity)?,
+        };
+        let q = vector::<7>("q", &q)?;
+        let qd = vector::<7>("qd", &qd)?;
+        rows_into::<7>("obstacles", &obstacles, &mut self.rows)?;
+        self.obstacles.clear();
+        for (i, r) in self.rows.iter().enumerate() {
+            if r[6] < 0.0 {
+                return Err(value_error(format!("obstacles: row {i} has radius {} < 0", r[6])));
+            }
+            self.obstacles.push(Obstacle {
+                position: [r[0], r[1], r[2]].into(),
+                velocity: [r[3], r[4], r[5]].into(),
+                radius: r[6],
+            });
+        }
+        let Self { inner, obstacles, .. } = self;
+        let tau = guard(|| {
+            let input = ControlInput { t, q, qd, reference, obstacles };
+            inner.step(&input).copied().map_err(control_error)
+        })?;
+        Ok(to_py_vector(py, &tau))
+    }
+
+    /// The last tick's signals: the nominal fields and the safety layer's, in one dict. A safety key that
+    /// also exists in the nominal telemetry with another value appears as "safety.<key>".
+    fn telemetry<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let json = guard(|| {
+            let tel = self.inner.telemetry();
+            let to_value = |v: serde_json::Result<serde_json::Value>| {
+                v.map_err(|e| PyRuntimeError::new_err(format!("telemetry serialisation failed: {e}")))
+            };
+            let mut merged = to_value(serde_json::to_value(tel.nominal))?;
+            let safety = to_value(serde_json::to_value(tel.safety))?;
+            if let (Some(out), serde_json::Value::Object(safety)) = (merged.as_object_mut(), safety) {
+                for (key, value) in safety {
+                    match out.get(&key) {
+                        None => {
+                            out.insert(key, value);
+                        }
+                        Some(v) if *v == value => {}
+                        Some(_) => {
+                            out.insert(format!("safety.{key}"), value);
+                        }
+                    }
+                }
+            }
+            Ok(merged.to_string())
+        })?;
+        py.import("json")?.call_method1("loads", (json,))
+    }
+
+    /// "ns_qp", "no_qp" or "no_ns".
+    #[getter]
+    fn variant(&self) -> &'static str {
+        self.inner.variant().as_str()
+    }
+}
+
+/// (Z, N) at q: the unit null-space row of the tip Jacobian (sign of the 6x6 minors) and
+/// N = (Z M Z^T)^-1 Z M, both (7,).
+#[pyfunction]
+pub(crate) fn null_space<'py>(
+    py: Python<'py>,
+    model: PyRef<'_, PyRobotModel>,
+    q: PyReadonlyArray1<'py, f64>,
+) -> PyResult<(Vector<'py>, Vector<'py>)> {
+    let q = vector::<7>("q", &q)?;
+    let ns = guard(|| Controller::null_space(model.inner(), &q).map_err(control_error))?;
+    Ok((to_py_vector(py, &ns.z), to_py_vector(py, &ns.n_t)))
+}
+
+/// q_D of (16): the configuration nearest q_mid with tip pose `pose` (4x4), solved from q_init.
+/// ValueError if the solve does not converge (e.g. an unreachable pose).
+#[pyfunction]
+pub(crate) fn solve_q_desired<'py>(
+    py: Python<'py>,
+    model: PyRef<'_, PyRobotModel>,
+    pose: PyReadonlyArray2<'py, f64>,
+    q_init: PyReadonlyArray1<'py, f64>,
+) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let pose = isometry("pose", &pose)?;
+    let q_init = vector::<7>("q_init", &q_init)?;
+    let sol = guard(|| {
+        Controller::solve_q_desired(model.inner(), &pose, &q_init, STANDALONE_Q_D_ITERATIONS).map_err(control_error)
+    })?;
+    if !sol.converged {
+        return Err(value_error(format!(
+            "pose: the q_D solve did not converge in {} iterations from q_init (pose residual {:e}, stationarity {:e}); \
+             the pose may be unreachable",
+            sol.iterations, sol.residual, sol.stationarity
+        )));
+    }
+    Ok(to_py_vector(py, &sol.q))
+}
+
+/// The 6x6 minors' null space and q_D as module functions (see `null_space`, `solve_q_desired`).
+pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyController>()?;
+    m.add_function(wrap_pyfunction!(null_space, m)?)?;
+    m.add_function(wrap_pyfunction!(solve_q_desired, m)?)?;
     Ok(())
+}
+
+/// "controller.<key>: <reason>" (the scenario's table is [controller]).
+fn settings_error(e: SettingsError) -> PyErr {
+    if e.key.is_empty() {
+        value_error(format!("controller: {}", e.reason))
+    } else {
+        value_error(format!("controller.{}: {}", e.key, e.reason))
+    }
+}
+
+/// Bad inputs are ValueErrors; a failure inside the controller is a RuntimeError.
+fn control_error(e: ControlError) -> PyErr {
+    match e {
+        ControlError::Settings(s) => settings_error(s),
+        ControlError::Input { what, reason } => value_error(format!("{what}: {reason}")),
+        e @ ControlError::TooManyObstacles { .. } => value_error(format!("obstacles: {e}")),
+        e => PyRuntimeError::new_err(e.to_string()),
+    }
+}
+
+/// A [w, x, y, z] quaternion argument, normalised; zero norm is an error.
+fn unit_quaternion(name: &str, a: &PyReadonlyArray1<'_, f64>) -> PyResult<UnitQuaternion<f64>> {
+    let wxyz = vector::<4>(name, a)?;
+    let quat = Quaternion::new(wxyz[0], wxyz[1], wxyz[2], wxyz[3]);
+    if quat.norm() <= 1e-9 {
+        return Err(value_error(format!("{name}: must have a nonzero norm")));
+    }
+    Ok(UnitQuaternion::from_quaternion(quat))
+}
+
+/// A 4x4 homogeneous pose argument: a proper rotation (to 1e-6) and a last row [0, 0, 0, 1].
+fn isometry(name: &str, a: &PyReadonlyArray2<'_, f64>) -> PyResult<Isometry3<f64>> {
+    let m = matrix::<4, 4>(name, a)?;
+    let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
+    let orthonormal = (r.transpose() * r - Matrix3::identity()).amax() <= 1e-6 && r.determinant() > 0.0;
+    let last_row = [m[(3, 0)], m[(3, 1)], m[(3, 2)], m[(3, 3)]] == [0.0, 0.0, 0.0, 1.0];
+    if !orthonormal || !last_row {
+        return Err(value_error(format!("{name}: must be a 4x4 homogeneous transform with a proper rotation")));
+    }
+    let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
+    Ok(Isometry3::from_parts(Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]), rotation))
 }

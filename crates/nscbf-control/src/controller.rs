@@ -1,0 +1,575 @@
+//! The control tick (docs/architecture.md): model update -> Z, N, v_N, M_N -> q_D (16) -> tau_task (14),
+//! tau_ns (15) -> u_nom -> safety layer z = [dk_n, dd_n] -> tau = u_nom + N^T [Z dq, -v_N] z + G -> limits.
+
+use std::sync::Arc;
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3, Vector6};
+use nscbf_model::{Mat7, RobotData, RobotModel, Vec7};
+
+use crate::error::ControlError;
+use crate::impedance::{nullspace_torque, pose_error, task_torque};
+use crate::limits::TorqueLimiter;
+use crate::nullspace::{null_space, NullSpace, NullSpaceTracker};
+use crate::q_desired::{solve_q_desired, QDesiredSolution};
+use crate::safety::SafetyInput;
+use crate::settings::{ControllerSettings, QDesiredSettings, Variant};
+use crate::telemetry::{NominalTelemetry, Telemetry};
+
+/// The safety layer's types, under one name used by settings.rs and telemetry.rs.
+pub(crate) use crate::safety as safety_api;
+
+use safety_api::SafetyLayer;
+
+/// The Cartesian reference xi_D(t) of the end effector (tip frame), world frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TaskReference {
+    /// Reference position (m).
+    pub position: Vector3<f64>,
+    /// Reference orientation.
+    pub orientation: UnitQuaternion<f64>,
+    /// Reference linear velocity (m/s), fed forward in the damping term of (14).
+    pub linear_velocity: Vector3<f64>,
+    /// Reference angular velocity (rad/s, world frame).
+    pub angular_velocity: Vector3<f64>,
+}
+
+impl TaskReference {
+    /// A still reference at `pose`.
+    pub fn fixed(pose: &Isometry3<f64>) -> Self {
+        Self {
+            position: pose.translation.vector,
+            orientation: pose.rotation,
+            linear_velocity: Vector3::zeros(),
+            angular_velocity: Vector3::zeros(),
+        }
+    }
+
+    /// The reference pose as an isometry.
+    pub fn pose(&self) -> Isometry3<f64> {
+        Isometry3::from_parts(Translation3::from(self.position), self.orientation)
+    }
+}
+
+/// An obstacle point (the operator's head) as the controller sees it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Obstacle {
+    /// Centre (m, world).
+    pub position: Vector3<f64>,
+    /// Velocity (m/s, world).
+    pub velocity: Vector3<f64>,
+    /// Radius r_o (m), >= 0.
+    pub radius: f64,
+}
+
+/// One tick's measurements and reference.
+#[derive(Debug, Clone, Copy)]
+pub struct ControlInput<'a> {
+    /// Simulation time (s).
+    pub t: f64,
+    /// Joint positions (rad).
+    pub q: Vec7,
+    /// Joint velocities (rad/s).
+    pub qd: Vec7,
+    /// Cartesian reference.
+    pub reference: TaskReference,
+    /// Obstacle points (at most `max_obstacles` of the settings).
+    pub obstacles: &'a [Obstacle],
+}
+
+/// The paper's controller: nominal k^d of Sec. III and the safety layer of Sec. IV. Settings and model
+/// are fixed; the state is the q_D warm start, the previous Z, the last torque and the safety layer's.
+pub struct Controller {
+    model: Arc<RobotModel>,
+    settings: ControllerSettings,
+    dt: f64,
+    data: RobotData,
+    /// Scratch for the q_D solver, whose iterations must not overwrite `data`.
+    solver_data: RobotData,
+    tracker: NullSpaceTracker,
+    q_d: Vec7,
+    limiter: TorqueLimiter,
+    safety: SafetyLayer,
+    tau: Vec7,
+    nominal: NominalTelemetry,
+}
+
+impl Controller {
+    /// Builds the controller for control period `dt` (s). Call [`Controller::reset`] before the first step.
+    pub fn new(model: Arc<RobotModel>, settings: ControllerSettings, dt: f64) -> Result<Self, ControlError> {
+        settings.validate()?;
+        if !(dt.is_finite() && dt > 0.0) {
+            return Err(ControlError::Input { what: "dt", reason: format!("must be finite and > 0, got {dt}") });
+        }
+        let safety = SafetyLayer::new(settings.safety(), &model, settings.max_obstacles())?;
+        let limiter = TorqueLimiter::new(model.tau_max() * settings.torque_limit_scale(), settings.torque_rate_limit() * dt);
+        let q_mid = model.q_mid();
+        let nominal = NominalTelemetry {
+            k_n: settings.nullspace_stiffness(),
+            d_n: settings.nullspace_damping(),
+            ..NominalTelemetry::default()
+        };
+        Ok(Self {
+            data: RobotData::new(&model),
+            solver_data: RobotData::new(&model),
+            tracker: NullSpaceTracker::default(),
+            q_d: q_mid,
+            limiter,
+            safety,
+            tau: Vec7::zeros(),
+            nominal,
+            model,
+            settings,
+            dt,
+        })
+    }
+
+    /// Start of an episode at configuration `q` (robot at rest): q_D is warm-started from `q`, the previous
+    /// Z and the safety layer's state are cleared, and the rate limiter starts from G(q).
+    pub fn reset(&mut self, q: &Vec7) -> Result<(), ControlError> {
+        finite("q", q.as_slice())?;
+        self.model.update(&mut self.data, q, &Vec7::zeros());
+        finite_computed("gravity torque", self.data.gravity.as_slice(), 0.0)?;
+        self.tracker.reset();
+        self.q_d = *q;
+        self.limiter.reset(&self.data.gravity);
+        self.tau = *self.limiter.last();
+        self.safety.reset();
+        Ok(())
+    }
+
+    /// One control tick: the commanded joint torque (gravity included, saturated, rate-limited, finite).
+    /// On an error nothing is sent and the nominal state (q_D warm start, Z, last torque) is not advanced.
+    pub fn step(&mut self, input: &ControlInput) -> Result<&Vec7, ControlError> {
+        self.check_input(input)?;
+        let t = input.t;
+        let (q, qd) = (&input.q, &input.qd);
+        let settings = &self.settings;
+        self.model.update(&mut self.data, q, qd);
+        let data = &self.data;
+
+        let ns = self.tracker.update(&data.jacobian, &data.mass).ok_or(ControlError::NonFinite { what: "null-space basis Z", t })?;
+        let mass_inv: Mat7 = data
+            .mass
+            .cholesky()
+            .ok_or(ControlError::NonFinite { what: "mass matrix inverse (M not positive definite)", t })?
+            .inverse();
+        let v_n = ns.velocity(qd);
+
+        let target = input.reference.pose();
+        let sol = solve_q_desired(&self.model, &mut self.solver_data, &target, &self.q_d, settings.q_desired());
+        let dq = sol.q - q;
+        let z_dq = ns.z.dot(&dq);
+
+        let error = pose_error(&target, &data.tip_pose);
+        let twist = data.jacobian * qd;
+        let r = &input.reference;
+        let ref_twist = Vector6::new(
+            r.linear_velocity.x,
+            r.linear_velocity.y,
+            r.linear_velocity.z,
+            r.angular_velocity.x,
+            r.angular_velocity.y,
+            r.angular_velocity.z,
+        );
+        let tau_task = task_torque(&data.jacobian, &error, &twist, &ref_twist, settings.cartesian_stiffness(), settings.cartesian_damping());
+        let (k_n, d_n) = (settings.nullspace_stiffness(), settings.nullspace_damping());
+        let with_ns = settings.variant() != Variant::NoNs;
+        let tau_ns = if with_ns { nullspace_torque(&ns.n_t, z_dq, v_n, k_n, d_n) } else { Vec7::zeros() };
+        let u_nominal = tau_task + tau_ns;
+
+        let apply_qp = settings.variant() == Variant::NsQp;
+        let decision = self.safety.filter(&SafetyInput {
+            model: &self.model,
+            data,
+            q,
+            qd,
+            mass_inv: &mass_inv,
+            z: &ns.z,
+            n_t: &ns.n_t,
+            dq: &dq,
+            v_n,
+            m_n: ns.m_n,
+            u_nominal: &u_nominal,
+            k_n,
+            d_n,
+            obstacles: input.obstacles,
+            dt: self.dt,
+            t,
+            apply_qp,
+        });
+        // The variation only exists for ns_qp; for the other variants the layer only observes.
+        let [dk_n, dd_n] = if apply_qp { decision.z } else { [0.0, 0.0] };
+        finite_computed("safety variation z", &[dk_n, dd_n], t)?;
+        let tau_qp = nullspace_torque(&ns.n_t, z_dq, v_n, dk_n, dd_n);
+
+        let limited = self.limiter.apply(&(u_nominal + tau_qp + data.gravity));
+        finite_computed("commanded torque", limited.tau.as_slice(), t)?;
+
+        // Commit the tick.
+        self.tracker.commit(&ns);
+        self.q_d = sol.q;
+        self.limiter.commit(&limited.tau);
+        self.tau = limited.tau;
+        let (k_applied, d_applied) = if with_ns { (k_n + dk_n, d_n + dd_n) } else { (0.0, 0.0) };
+        let (q_min, q_max) = (self.model.q_min(), self.model.q_max());
+        let n = &mut self.nominal;
+        n.t = t;
+        n.tau = limited.tau.into();
+        n.tau_task = tau_task.into();
+        n.tau_ns = tau_ns.into();
+        n.tau_qp = tau_qp.into();
+        n.tau_gravity = data.gravity.into();
+        n.task_error = error.into();
+        n.task_error_norm_m = error.fixed_rows::<3>(0).norm();
+        n.task_error_norm_rad = error.fixed_rows::<3>(3).norm();
+        n.z = ns.z.into();
+        n.z_dq = z_dq;
+        n.v_n = v_n;
+        n.m_n = ns.m_n;
+        n.manipulability = ns.manipulability;
+        n.k_n = k_n;
+        n.d_n = d_n;
+        n.k_n_applied = k_applied;
+        n.d_n_applied = d_applied;
+        n.q_d = sol.q.into();
+        n.q_mid_dist = (q - self.model.q_mid()).norm();
+        n.q_d_residual = sol.residual;
+        n.q_d_stationarity = sol.stationarity;
+        n.q_d_iterations = u32::try_from(sol.iterations).unwrap_or(u32::MAX);
+        n.q_d_converged = sol.converged;
+        n.q_d_outside_limits = (0..q_min.len()).filter(|&i| sol.q[i] < q_min[i] || sol.q[i] > q_max[i]).count() as u32;
+        n.torque_saturated = limited.saturated;
+        n.rate_limited = limited.rate_limited;
+        n.rank_deficient = ns.rank_deficient;
+        Ok(&self.tau)
+    }
+
+    fn check_input(&self, input: &ControlInput) -> Result<(), ControlError> {
+        finite("t", &[input.t])?;
+        finite("q", input.q.as_slice())?;
+        finite("qd", input.qd.as_slice())?;
+        let r = &input.reference;
+        finite("reference.position", r.position.as_slice())?;
+        finite("reference.orientation", r.orientation.coords.as_slice())?;
+        finite("reference.linear_velocity", r.linear_velocity.as_slice())?;
+        finite("reference.angular_velocity", r.angular_velocity.as_slice())?;
+        let max = self.settings.max_obstacles();
+        if input.obstacles.len() > max {
+            return Err(ControlError::TooManyObstacles { given: input.obstacles.len(), max });
+        }
+        for (i, o) in input.obstacles.iter().enumerate() {
+            let ok = o.position.iter().chain(o.velocity.iter()).all(|x| x.is_finite());
+            if !(ok && o.radius.is_finite() && o.radius >= 0.0) {
+                return Err(ControlError::Input {
+                    what: "obstacles",
+                    reason: format!("obstacle {i} must have finite position and velocity and a finite radius >= 0, got {o:?}"),
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The last tick's signals (nominal and safety).
+    pub fn telemetry(&self) -> Telemetry<'_> {
+        Telemetry { nominal: &self.nominal, safety: self.safety.telemetry() }
+    }
+
+    /// The model workspace at the last step's (q, qd) (or the reset configuration).
+    pub fn data(&self) -> &RobotData {
+        &self.data
+    }
+
+    /// The settings.
+    pub fn settings(&self) -> &ControllerSettings {
+        &self.settings
+    }
+
+    /// The running variant.
+    pub fn variant(&self) -> Variant {
+        self.settings.variant()
+    }
+
+    /// The model.
+    pub fn model(&self) -> &Arc<RobotModel> {
+        &self.model
+    }
+
+    /// Control period (s).
+    pub fn dt(&self) -> f64 {
+        self.dt
+    }
+
+    /// The last commanded torque.
+    pub fn torque(&self) -> &Vec7 {
+        &self.tau
+    }
+
+    /// Standalone null space at `q` (Z with the minors' sign, no history): for tests and the Python API.
+    /// Allocates a workspace; not for the control tick.
+    pub fn null_space(model: &RobotModel, q: &Vec7) -> Result<NullSpace, ControlError> {
+        finite("q", q.as_slice())?;
+        let mut data = RobotData::new(model);
+        model.update(&mut data, q, &Vec7::zeros());
+        null_space(&data.jacobian, &data.mass)
+            .ok_or(ControlError::Input { what: "q", reason: "the tip Jacobian is rank-deficient here, Z is undefined".into() })
+    }
+
+    /// Standalone q_D of (16) for a target pose from `q_init` (up to `max_iterations`, default tolerance and
+    /// step): for tests and the Python API. Allocates a workspace; not for the control tick.
+    pub fn solve_q_desired(
+        model: &RobotModel,
+        target: &Isometry3<f64>,
+        q_init: &Vec7,
+        max_iterations: usize,
+    ) -> Result<QDesiredSolution, ControlError> {
+        finite("q_init", q_init.as_slice())?;
+        finite("pose", target.translation.vector.as_slice())?;
+        finite("pose", target.rotation.coords.as_slice())?;
+        let mut data = RobotData::new(model);
+        let settings = QDesiredSettings { max_iterations, ..QDesiredSettings::default() };
+        Ok(solve_q_desired(model, &mut data, target, q_init, &settings))
+    }
+}
+
+fn finite(what: &'static str, xs: &[f64]) -> Result<(), ControlError> {
+    match xs.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(ControlError::Input { what, reason: format!("element {i} is {}, must be finite", xs[i]) }),
+    }
+}
+
+fn finite_computed(what: &'static str, xs: &[f64], t: f64) -> Result<(), ControlError> {
+    if xs.iter().all(|x| x.is_finite()) {
+        Ok(())
+    } else {
+        Err(ControlError::NonFinite { what, t })
+    }
+}
+
+/// Shared by the unit tests of this crate: the project's Panda model and random states.
+#[cfg(test)]
+pub(crate) mod test_support {
+    use std::sync::{Arc, OnceLock};
+
+    use nscbf_model::{RobotModel, Vec7};
+    use rand::Rng;
+
+    /// models/panda.urdf with tip panda_link8, loaded once.
+    pub(crate) fn panda() -> Arc<RobotModel> {
+        static MODEL: OnceLock<Arc<RobotModel>> = OnceLock::new();
+        MODEL
+            .get_or_init(|| {
+                let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/panda.urdf");
+                Arc::new(RobotModel::from_urdf_file(&path, "panda_link8").expect("models/panda.urdf loads"))
+            })
+            .clone()
+    }
+
+    /// Uniform in the joint limits shrunk by 5 % at each end.
+    pub(crate) fn random_q(model: &RobotModel, rng: &mut impl Rng) -> Vec7 {
+        let (lo, hi) = (model.q_min(), model.q_max());
+        Vec7::from_fn(|i, _| {
+            let m = 0.05 * (hi[i] - lo[i]);
+            rng.random_range(lo[i] + m..hi[i] - m)
+        })
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::test_support::panda;
+    use super::*;
+
+    fn controller(variant: Variant) -> Controller {
+        let settings = ControllerSettings::builder().variant(variant).build().unwrap();
+        Controller::new(panda(), settings, 1e-3).unwrap()
+    }
+
+    fn q0() -> Vec7 {
+        Vec7::from_column_slice(&[0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
+    }
+
+    fn input_at<'a>(c: &Controller, q: Vec7, t: f64, obstacles: &'a [Obstacle]) -> ControlInput<'a> {
+        let mut data = RobotData::new(c.model());
+        c.model().update_kinematics(&mut data, &q0());
+        ControlInput { t, q, qd: Vec7::zeros(), reference: TaskReference::fixed(&data.tip_pose), obstacles }
+    }
+
+    #[test]
+    fn at_rest_on_the_reference_with_q_d_there_it_commands_gravity() {
+        let mut c = controller(Variant::NoQp);
+        let q = q0();
+        c.reset(&q).unwrap();
+        // Make q itself the q_D of its pose: then dq = 0 and every term but G vanishes.
+        let mut data = RobotData::new(c.model());
+        c.model().update_kinematics(&mut data, &q);
+        let q_d = Controller::solve_q_desired(c.model(), &data.tip_pose, &q, 200).unwrap().q;
+        c.reset(&q_d).unwrap();
+        c.model().update_kinematics(&mut data, &q_d);
+        let reference = TaskReference::fixed(&data.tip_pose);
+        let input = ControlInput { t: 0.0, q: q_d, qd: Vec7::zeros(), reference, obstacles: &[] };
+        let tau = *c.step(&input).unwrap();
+        let g = c.data().gravity;
+        assert!((tau - g).norm() < 1e-6, "tau - G = {}", tau - g);
+        let tel = c.telemetry().nominal;
+        assert!(tel.q_d_converged && tel.task_error_norm_m < 1e-12 && tel.z_dq.abs() < 1e-8);
+    }
+
+    #[test]
+    fn variants_differ_only_in_the_null_space_torque() {
+        // q away from q_D: the null-space spring acts for no_qp, not for no_ns; the task torque is shared.
+        let q = q0() + Vec7::from_column_slice(&[0.2, 0.0, -0.2, 0.0, 0.1, 0.0, 0.0]);
+        let mut taus = Vec::new();
+        for v in [Variant::NoQp, Variant::NoNs] {
+            let mut c = controller(v);
+            c.reset(&q).unwrap();
+            let inp = input_at(&c, q, 0.0, &[]);
+            c.step(&inp).unwrap();
+            let n = *c.telemetry().nominal;
+            taus.push(n);
+        }
+        assert_eq!(taus[0].tau_task, taus[1].tau_task);
+        assert!(taus[1].tau_ns.iter().all(|&x| x == 0.0));
+        assert!(taus[0].tau_ns.iter().any(|&x| x.abs() > 1e-3));
+        assert!(taus[0].z_dq.abs() > 1e-3);
+        assert_eq!(taus[1].k_n_applied, 0.0);
+    }
+
+    #[test]
+    fn bad_inputs_are_named_and_never_produce_nan() {
+        let mut c = controller(Variant::NsQp);
+        c.reset(&q0()).unwrap();
+        let good = input_at(&c, q0(), 0.0, &[]);
+        let mut bad = good;
+        bad.qd[3] = f64::NAN;
+        assert!(matches!(c.step(&bad), Err(ControlError::Input { what: "qd", .. })));
+        let mut bad = good;
+        bad.reference.position.y = f64::INFINITY;
+        assert!(matches!(c.step(&bad), Err(ControlError::Input { what: "reference.position", .. })));
+        let obstacle = Obstacle { position: Vector3::new(0.5, 0.0, 0.5), velocity: Vector3::zeros(), radius: -0.1 };
+        let obstacles = [obstacle];
+        let bad = ControlInput { obstacles: &obstacles, ..good };
+        assert!(matches!(c.step(&bad), Err(ControlError::Input { what: "obstacles", .. })));
+        let many = vec![Obstacle { radius: 0.1, ..obstacle }; 33];
+        let bad = ControlInput { obstacles: &many, ..good };
+        assert!(matches!(c.step(&bad), Err(ControlError::TooManyObstacles { given: 33, max: 32 })));
+        assert!(c.reset(&Vec7::from_element(f64::NAN)).is_err());
+        assert!(matches!(
+            Controller::new(panda(), ControllerSettings::default(), 0.0),
+            Err(ControlError::Input { what: "dt", .. })
+        ));
+        // After the rejected ticks a good one works and is finite.
+        assert!(c.step(&good).unwrap().iter().all(|x| x.is_finite()));
+    }
+
+    #[test]
+    fn commanded_torque_respects_limits_and_rate_from_gravity() {
+        let mut c = controller(Variant::NoQp);
+        let q = q0();
+        c.reset(&q).unwrap();
+        let g0 = c.data().gravity;
+        // A reference 0.5 m away: the impedance asks for far more than 1 Nm per tick.
+        let mut inp = input_at(&c, q, 0.0, &[]);
+        inp.reference.position.x += 0.5;
+        let tau_max = *c.model().tau_max();
+        let mut last = g0;
+        for k in 0..300 {
+            inp.t = k as f64 * 1e-3;
+            let tau = *c.step(&inp).unwrap();
+            for i in 0..7 {
+                assert!(tau[i].abs() <= tau_max[i] + 1e-12);
+                assert!((tau[i] - last[i]).abs() <= 1.0 + 1e-9, "joint {i} changed by {}", tau[i] - last[i]);
+            }
+            if k == 0 {
+                assert!(c.telemetry().nominal.rate_limited > 0);
+            }
+            last = tau;
+        }
+        let tel = c.telemetry().nominal;
+        assert!(tel.torque_saturated > 0, "with a 0.5 m error some joint should saturate: {:?}", tel.tau);
+    }
+
+    #[test]
+    fn default_dampers_are_stable_at_1khz() {
+        // An explicit damper B at period dt is stable (and does not ring) when dt eig(M^-1 B) < 1 (< 2 for
+        // stability); B = J^T D J + d_n N^T N. eig(M^-1 B) = eig(L^-1 B L^-T) with M = L L^T.
+        use crate::controller::test_support::random_q;
+        use rand::{rngs::StdRng, SeedableRng};
+        let model = panda();
+        let s = ControllerSettings::default();
+        let mut data = RobotData::new(&model);
+        let mut rng = StdRng::seed_from_u64(16);
+        let d = nalgebra::Matrix6::from_diagonal(&Vector6::from_column_slice(s.cartesian_damping()));
+        let mut worst = 0.0f64;
+        for _ in 0..500 {
+            model.update(&mut data, &random_q(&model, &mut rng), &Vec7::zeros());
+            let ns = null_space(&data.jacobian, &data.mass).unwrap();
+            let b = data.jacobian.transpose() * d * data.jacobian + ns.n_t * ns.n_t.transpose() * s.nullspace_damping();
+            let l_inv = data.mass.cholesky().unwrap().l().try_inverse().unwrap();
+            let eig = (l_inv * b * l_inv.transpose()).symmetric_eigenvalues();
+            worst = worst.max(eig.max() * 1e-3);
+        }
+        assert!(worst < 1.0, "dt * eig(M^-1 B) up to {worst}");
+    }
+
+    /// Semi-implicit Euler on the model's own dynamics, M qdd = tau - C qd - G, at 1 kHz.
+    fn simulate(c: &mut Controller, q0: Vec7, reference: TaskReference, seconds: f64) -> Vec<NominalTelemetry> {
+        let model = c.model().clone();
+        let mut data = RobotData::new(&model);
+        let (mut q, mut qd) = (q0, Vec7::zeros());
+        c.reset(&q).unwrap();
+        let mut out = Vec::new();
+        for k in 0..(seconds * 1e3) as usize {
+            let input = ControlInput { t: k as f64 * 1e-3, q, qd, reference, obstacles: &[] };
+            let tau = *c.step(&input).unwrap();
+            model.update(&mut data, &q, &qd);
+            let qdd = data.mass.cholesky().unwrap().solve(&(tau - data.coriolis * qd - data.gravity));
+            qd += qdd * 1e-3;
+            q += qd * 1e-3;
+            out.push(*c.telemetry().nominal);
+        }
+        out
+    }
+
+    #[test]
+    fn null_space_motion_approaches_q_mid_while_the_tip_holds() {
+        let q0 = Vec7::from_column_slice(&[0.6, -0.5, -0.7, -2.0, 0.5, 2.4, 0.3]);
+        let mut c = controller(Variant::NoQp);
+        let mut data = RobotData::new(c.model());
+        c.model().update_kinematics(&mut data, &q0);
+        let reference = TaskReference::fixed(&data.tip_pose);
+        let log = simulate(&mut c, q0, reference, 3.0);
+        let first = log.first().unwrap();
+        let last = log.last().unwrap();
+        let worst_tip = log.iter().map(|n| n.task_error_norm_m).fold(0.0, f64::max);
+        // The minimum of |q - q_mid| on the self-motion manifold of this pose is q_D's distance.
+        let q_d_dist = (Vec7::from(last.q_d) - c.model().q_mid()).norm();
+        assert!(first.q_mid_dist - q_d_dist > 0.2, "{} -> {q_d_dist}", first.q_mid_dist);
+        assert!(last.q_mid_dist - q_d_dist < 1e-2, "not converged: {} vs {q_d_dist}", last.q_mid_dist);
+        assert!(worst_tip < 2e-3, "tip moved {worst_tip} m");
+        // Monotone approach (no ringing) of the null-space error after the first 50 ms.
+        let sign_changes = log.windows(2).skip(50).filter(|w| w[0].z_dq.signum() != w[1].z_dq.signum() && w[1].z_dq.abs() > 1e-4).count();
+        assert_eq!(sign_changes, 0);
+        // The rate limiter only acts in the first ticks (from G(q0)), not in steady state.
+        let late_rate_limited: u32 = log.iter().skip(200).map(|n| n.rate_limited).sum();
+        assert_eq!(late_rate_limited, 0);
+        eprintln!(
+            "closed loop (own model): |q - q_mid| {:.3} -> {:.4} (q_D at {q_d_dist:.4}), tip error <= {:.3} mm",
+            first.q_mid_dist,
+            last.q_mid_dist,
+            worst_tip * 1e3
+        );
+    }
+
+    #[test]
+    fn telemetry_serialises_with_the_safety_part() {
+        let mut c = controller(Variant::NsQp);
+        c.reset(&q0()).unwrap();
+        let inp = input_at(&c, q0(), 0.5, &[]);
+        c.step(&inp).unwrap();
+        let v = serde_json::to_value(c.telemetry()).unwrap();
+        assert_eq!(v["nominal"]["t"], 0.5);
+        assert!(v.get("safety").is_some());
+    }
+}

@@ -1,0 +1,184 @@
+//! One SCBF (31) per (capsule, obstacle point) pair and its constraint row (32)-(33), mapped onto
+//! z = [dk_n, dd_n] by (34). The derivation, the relative-velocity form and every edge case are in
+//! docs/safety.md; the code follows it term by term.
+
+use nalgebra::Vector3;
+use nscbf_model::{Mat3x7, Vec7};
+
+use super::capsule::{ClosestPoint, WorldSegment};
+use super::settings::{ObstacleMotion, SafetySettings};
+
+/// The per-tick quantities every row shares.
+pub struct RowContext<'a> {
+    /// Joint velocities.
+    pub qd: &'a Vec7,
+    /// M^-1.
+    pub mass_inv: &'a nscbf_model::Mat7,
+    /// M^-1 C qd (computed once per tick).
+    pub minv_c_qd: &'a Vec7,
+    /// N^T as a column.
+    pub n_t: &'a Vec7,
+    /// Z dq (scalar, r = 1).
+    pub z_dq: f64,
+    /// v_N.
+    pub v_n: f64,
+    /// k^d, the nominal input (gravity excluded).
+    pub u_nominal: &'a Vec7,
+}
+
+/// An obstacle point as the barrier sees it.
+#[derive(Debug, Clone, Copy)]
+pub struct ObstaclePoint {
+    /// rho_o (world, m).
+    pub position: Vector3<f64>,
+    /// d rho_o / dt (world, m/s).
+    pub velocity: Vector3<f64>,
+    /// r_o (m).
+    pub radius: f64,
+}
+
+/// Everything about one barrier row at the last tick (recorded, and returned to Python).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct BarrierRow {
+    /// Capsule index (model.capsules() order).
+    pub capsule: usize,
+    /// Obstacle point index.
+    pub obstacle: usize,
+    /// h_i (31), signed-root form (m/s).
+    pub h: f64,
+    /// d_i = |rho_i - rho_o| (m).
+    pub d: f64,
+    /// d_i - D_s,i (m), D_s,i = r_r,i + r_o + margin.
+    pub gap: f64,
+    /// d/dt d_i = n_i . v_rel (m/s).
+    pub d_dot: f64,
+    /// rho_i (world, m).
+    pub rho: Vector3<f64>,
+    /// n_i (unit).
+    pub n: Vector3<f64>,
+    /// A_BF,i (32) as a row over u (1x7).
+    pub a_bf: [f64; 7],
+    /// b_BF,i (33).
+    pub b_bf: f64,
+    /// d_i gamma sign(h_i)|h_i|^omega, the class-K term inside b_BF,i.
+    pub kappa: f64,
+    /// A'_BF,i (34) over z = [dk_n, dd_n].
+    pub a_z: [f64; 2],
+    /// b'_BF,i (34).
+    pub b_z: f64,
+    /// True when the row was relaxed to `0 <= 1` (beyond activation_h / activation_distance).
+    pub relaxed: bool,
+    /// True when d_i <= D_s,i (outside the safe distance: the signed root is used).
+    pub inside: bool,
+    /// True when the sqrt_floor bounded the a/sqrt term (|2 a (d - D_s)| < sqrt_floor^2).
+    pub floored: bool,
+    /// True when n_i came from the fallback direction (d_i below MIN_DISTANCE).
+    pub n_fallback: bool,
+    /// True when rho_i is strictly inside the segment (it slides as the link moves).
+    pub interior: bool,
+}
+
+/// sign(h) |h|^omega: the class-K term for any sign of h and any omega > 0, never NaN for finite h.
+pub fn class_k(h: f64, omega: f64) -> f64 {
+    if h == 0.0 {
+        0.0
+    } else {
+        h.signum() * h.abs().powf(omega)
+    }
+}
+
+/// Builds the row for one pair. `jac` is J_i, `jdot_qd` is Jdot_i qd of rho_i held on the link.
+#[allow(clippy::too_many_arguments)]
+pub fn barrier_row(
+    settings: &SafetySettings,
+    ctx: &RowContext<'_>,
+    seg: &WorldSegment,
+    cp: &ClosestPoint,
+    jac: &Mat3x7,
+    jdot_qd: &Vector3<f64>,
+    capsule_radius: f64,
+    obstacle: &ObstaclePoint,
+) -> BarrierRow {
+    let a_br = settings.a_br;
+    let d = cp.d;
+    let n = cp.n;
+    let v_point = jac * ctx.qd;
+    let v_rel = match settings.obstacle_motion {
+        ObstacleMotion::Relative => v_point - obstacle.velocity,
+        ObstacleMotion::Still => v_point,
+    };
+    let d_dot = n.dot(&v_rel);
+    let d_s = capsule_radius + obstacle.radius + settings.margin;
+    let theta = 2.0 * a_br * (d - d_s);
+    let root_abs = theta.abs().sqrt();
+    // Signed root: continuous through d = D_s and increasing in d, so h keeps its meaning outside.
+    let root = if theta >= 0.0 { root_abs } else { -root_abs };
+    let h = root + d_dot;
+    // d/dt of the signed root is a d_dot / sqrt|theta| on both sides; the floor keeps it finite at 0.
+    let floored = root_abs < settings.sqrt_floor;
+    let root_rate = a_br * d_dot / root_abs.max(settings.sqrt_floor);
+
+    // (32): A_BF = -Delta^T J M^-1 = -d n^T J M^-1 (M^-1 symmetric).
+    let g = jac.transpose() * n;
+    let a_bf_col = -(ctx.mass_inv * g) * d;
+    // (33), relative form: with the obstacle's acceleration taken as zero (bounded by
+    // obstacle_accel_bound when set), d (dh/dt + gamma phi(h)) >= 0.
+    let tangential = (v_rel.norm_squared() - d_dot * d_dot).max(0.0);
+    let drift = d * n.dot(&(jdot_qd - jac * ctx.minv_c_qd));
+    let kappa = d * settings.gamma * class_k(h, settings.omega);
+    let e2 = seg.e.norm_squared();
+    // The closest point slides along the segment: d'' loses (d_st D)^2 / d_ss D (docs/safety.md).
+    let slide = if settings.sliding_correction && cp.interior && e2 > 0.0 {
+        let c = d * n.dot(&seg.e_dot) + seg.e.dot(&v_rel);
+        c * c / e2
+    } else {
+        0.0
+    };
+    let b_bf = d * root_rate + tangential + drift + kappa - d * settings.obstacle_accel_bound - slide;
+
+    // (34): the added torque is N^T [Z dq, -v_N] z.
+    let a_nt = a_bf_col.dot(ctx.n_t);
+    let mut a_z = [a_nt * ctx.z_dq, -a_nt * ctx.v_n];
+    let mut b_z = b_bf - a_bf_col.dot(ctx.u_nominal);
+    let relaxed = h > settings.activation_h || d > settings.activation_distance;
+    if relaxed {
+        a_z = [0.0; 2];
+        b_z = 1.0;
+    }
+    let mut a_bf = [0.0; 7];
+    for (k, v) in a_bf.iter_mut().enumerate() {
+        *v = a_bf_col[k];
+    }
+    BarrierRow {
+        capsule: 0,
+        obstacle: 0,
+        h,
+        d,
+        gap: d - d_s,
+        d_dot,
+        rho: cp.rho,
+        n,
+        a_bf,
+        b_bf,
+        kappa,
+        a_z,
+        b_z,
+        relaxed,
+        inside: theta < 0.0,
+        floored,
+        n_fallback: cp.n_fallback,
+        interior: cp.interior,
+    }
+}
+
+impl BarrierRow {
+    /// True when every number in the row is finite (asserted by the tests, checked every tick).
+    pub fn is_finite(&self) -> bool {
+        [self.h, self.d, self.gap, self.d_dot, self.b_bf, self.kappa, self.b_z, self.a_z[0], self.a_z[1]]
+            .iter()
+            .chain(self.a_bf.iter())
+            .chain(self.rho.iter())
+            .chain(self.n.iter())
+            .all(|x| x.is_finite())
+    }
+}

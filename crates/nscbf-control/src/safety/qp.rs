@@ -1,0 +1,421 @@
+//! The two-variable QP (45) with Clarabel, built once and updated in place every tick.
+//!
+//! Problem in z = [dk_n, dd_n] (and an optional slack s >= 0):
+//!
+//! ```text
+//! min 1/2 (dk^2 + beta^2 dd^2) + w s^2   s.t.  a_i . z - c_i s <= b_i,  lo <= z <= hi,  0 <= s <= S_CAP
+//! ```
+//!
+//! Internally the variables are scaled to y = [dk, beta dd, sqrt(2 w) s] so that the cost is 1/2 |y|^2
+//! (P = I, fixed for the episode), and every row is normalised to unit length in y. Equilibration is then
+//! unnecessary and is switched off: Clarabel computes its scaling once at setup, and a scaling computed
+//! from the first tick's data would be stale for every later tick. A row whose right-hand side lies
+//! beyond the box's circumscribed sphere is replaced by a constant row of the same verdict (`0 <= 1` if it
+//! is redundant inside the box, `0 <= -1` if it excludes the whole box); so is a zero row. This keeps the
+//! data small and the verdict exact.
+
+use std::time::Instant;
+
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{
+    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
+};
+use serde::Deserialize;
+
+use crate::error::SettingsError;
+
+/// Upper bound on the slack s (units of d/dt h, m/s^2): a bounded box keeps the row replacement exact.
+pub const S_CAP: f64 = 1e3;
+
+/// Clarabel settings exposed to scenarios (`[controller.safety.solver]`); everything else is fixed.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct QpSolverSettings {
+    /// Interior-point iterations at most (Clarabel's `max_iter`).
+    pub max_iter: u32,
+    /// Wall-clock limit of one solve (s); past it the status is MaxTime and the fallback runs. Default
+    /// infinity: a simulation must not depend on the machine's load (set it for real-time use).
+    pub time_limit: f64,
+    /// Absolute and relative duality-gap tolerance.
+    pub tol_gap: f64,
+    /// Primal/dual feasibility tolerance.
+    pub tol_feas: f64,
+    /// Infeasibility certificate tolerance (absolute and relative).
+    pub tol_infeas: f64,
+}
+
+impl Default for QpSolverSettings {
+    fn default() -> Self {
+        // Clarabel's own defaults; the exact polish (see `polish`) brings accepted answers to ~1e-14.
+        Self { max_iter: 100, time_limit: f64::INFINITY, tol_gap: 1e-8, tol_feas: 1e-8, tol_infeas: 1e-8 }
+    }
+}
+
+impl QpSolverSettings {
+    /// Checks ranges; keys are relative to `[controller.safety]`.
+    pub fn validate(&self) -> Result<(), SettingsError> {
+        if self.max_iter == 0 {
+            return Err(SettingsError::new("solver.max_iter", "must be >= 1"));
+        }
+        for (key, v) in [
+            ("solver.time_limit", self.time_limit),
+            ("solver.tol_gap", self.tol_gap),
+            ("solver.tol_feas", self.tol_feas),
+            ("solver.tol_infeas", self.tol_infeas),
+        ] {
+            if !(v > 0.0) {
+                return Err(SettingsError::new(key, format!("must be > 0, got {v}")));
+            }
+        }
+        Ok(())
+    }
+
+    /// Clarabel settings: these tolerances, presolve off and zeros kept (both needed by `update_A`,
+    /// `update_b`), no equilibration (see the module doc), quiet.
+    pub fn clarabel(&self) -> Result<DefaultSettings<f64>, String> {
+        DefaultSettingsBuilder::default()
+            .max_iter(self.max_iter)
+            .time_limit(self.time_limit)
+            .verbose(false)
+            .tol_gap_abs(self.tol_gap)
+            .tol_gap_rel(self.tol_gap)
+            .tol_feas(self.tol_feas)
+            .tol_infeas_abs(self.tol_infeas)
+            .tol_infeas_rel(self.tol_infeas)
+            .presolve_enable(false)
+            .input_sparse_dropzeros(false)
+            .equilibrate_enable(false)
+            .build()
+            .map_err(|e| e.to_string())
+    }
+}
+
+/// One general row `a . z - slack * s <= b` (slack >= 0 is only used by the slack instance).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct QpRow {
+    /// Coefficients of dk_n and dd_n.
+    pub a: [f64; 2],
+    /// Right-hand side.
+    pub b: f64,
+    /// Coefficient of -s (0 for rows that must hold exactly, e.g. the tank row).
+    pub slack: f64,
+}
+
+/// The outcome of one solve.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct QpSolution {
+    /// Clarabel's status.
+    pub status: SolverStatus,
+    /// z = [dk_n, dd_n] (meaningful when the status is Solved or AlmostSolved).
+    pub z: [f64; 2],
+    /// Slack s (0 without a slack variable).
+    pub s: f64,
+    /// Interior-point iterations.
+    pub iterations: u32,
+    /// Wall-clock time of update + solve (microseconds).
+    pub solve_time_us: f64,
+    /// z = 0 satisfied every row: the optimum without calling Clarabel.
+    pub trivial: bool,
+}
+
+impl QpSolution {
+    /// Solved, or AlmostSolved (accepted, reduced accuracy).
+    pub fn accepted(&self) -> bool {
+        matches!(self.status, SolverStatus::Solved | SolverStatus::AlmostSolved)
+    }
+}
+
+/// Clarabel's status as a stable string for telemetry.
+pub fn status_name(s: SolverStatus) -> &'static str {
+    match s {
+        SolverStatus::Unsolved => "Unsolved",
+        SolverStatus::Solved => "Solved",
+        SolverStatus::PrimalInfeasible => "PrimalInfeasible",
+        SolverStatus::DualInfeasible => "DualInfeasible",
+        SolverStatus::AlmostSolved => "AlmostSolved",
+        SolverStatus::AlmostPrimalInfeasible => "AlmostPrimalInfeasible",
+        SolverStatus::AlmostDualInfeasible => "AlmostDualInfeasible",
+        SolverStatus::MaxIterations => "MaxIterations",
+        SolverStatus::MaxTime => "MaxTime",
+        SolverStatus::NumericalError => "NumericalError",
+        SolverStatus::InsufficientProgress => "InsufficientProgress",
+        SolverStatus::CallbackTerminated => "CallbackTerminated",
+    }
+}
+
+/// A Clarabel instance of fixed shape: `capacity` general rows, 4 box rows on z and (with a slack)
+/// 2 bound rows on s. The CSC pattern of A is dense (all `m * nvar` entries stored, zeros kept).
+pub struct TwoVarQp {
+    solver: DefaultSolver<f64>,
+    capacity: usize,
+    nvar: usize,
+    m: usize,
+    beta: f64,
+    /// sqrt(2 w): y2 = sigma * s. 0 without a slack.
+    sigma: f64,
+    /// Column-major values of A (m x nvar), the order of the dense CSC pattern.
+    a_nz: Vec<f64>,
+    b: Vec<f64>,
+}
+
+impl TwoVarQp {
+    /// Builds the solver once. `slack_weight`: Some(w > 0) adds the slack variable with cost w s^2.
+    pub fn new(
+        capacity: usize,
+        beta: f64,
+        slack_weight: Option<f64>,
+        settings: &QpSolverSettings,
+    ) -> Result<Self, String> {
+        if !(beta > 0.0 && beta.is_finite()) {
+            return Err(format!("beta must be finite and > 0, got {beta}"));
+        }
+        let (nvar, sigma) = match slack_weight {
+            Some(w) if w > 0.0 && w.is_finite() => (3, (2.0 * w).sqrt()),
+            Some(w) => return Err(format!("slack weight must be finite and > 0, got {w}")),
+            None => (2, 0.0),
+        };
+        let m = capacity + 4 + if nvar == 3 { 2 } else { 0 };
+        let p = CscMatrix::identity(nvar);
+        let q = vec![0.0; nvar];
+        let colptr: Vec<usize> = (0..=nvar).map(|j| j * m).collect();
+        let rowval: Vec<usize> = (0..nvar).flat_map(|_| 0..m).collect();
+        // Placeholder data: every row `0 <= 1`; real values arrive through update_A / update_b.
+        let a_nz = vec![0.0; m * nvar];
+        let b = vec![1.0; m];
+        let a = CscMatrix::new(m, nvar, colptr, rowval, a_nz.clone());
+        let cones = [SupportedConeT::NonnegativeConeT(m)];
+        let solver = DefaultSolver::new(&p, &q, &a, &b, &cones, settings.clarabel()?).map_err(|e| e.to_string())?;
+        if !solver.is_data_update_allowed() {
+            return Err("Clarabel refuses in-place data updates with these settings".into());
+        }
+        Ok(Self { solver, capacity, nvar, m, beta, sigma, a_nz, b })
+    }
+
+    /// Number of general rows this instance holds.
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// Solves with `rows` (at most `capacity`; extra rows are ignored and reported as an error status)
+    /// and the box `lo <= z <= hi`. Finite inputs are the caller's contract; a non-finite row is
+    /// replaced by `0 <= -1` so that the verdict is infeasible rather than NaN.
+    pub fn solve(&mut self, rows: &[QpRow], lo: [f64; 2], hi: [f64; 2]) -> QpSolution {
+        let start = Instant::now();
+        if rows.len() > self.capacity {
+            return QpSolution {
+                status: SolverStatus::NumericalError,
+                z: [0.0; 2],
+                s: 0.0,
+                iterations: 0,
+                solve_time_us: 0.0,
+                trivial: false,
+            };
+        }
+        // z = 0, the unconstrained minimiser, is the optimum whenever it satisfies every row; Clarabel is
+        // not called then (its iterations can stall when the solution activates no constraint).
+        let zero_ok = rows.iter().all(|r| r.b >= 0.0) && lo[0] <= 0.0 && lo[1] <= 0.0 && hi[0] >= 0.0 && hi[1] >= 0.0;
+        if zero_ok {
+            return QpSolution { status: SolverStatus::Solved, z: [0.0; 2], s: 0.0, iterations: 0, solve_time_us: 0.0, trivial: true };
+        }
+        let beta = self.beta;
+        // y-space box: |y0| <= max(|lo0|,|hi0|), |y1| <= beta * max(..), 0 <= y2 <= sigma * S_CAP.
+        let r0 = lo[0].abs().max(hi[0].abs());
+        let r1 = beta * lo[1].abs().max(hi[1].abs());
+        let r2 = self.sigma * S_CAP;
+        let radius = (r0 * r0 + r1 * r1 + r2 * r2).sqrt();
+        for i in 0..self.m {
+            let (y, rhs) = if i < rows.len() {
+                let r = &rows[i];
+                let c = if self.nvar == 3 { r.slack / self.sigma } else { 0.0 };
+                normalise([r.a[0], r.a[1] / beta, -c], r.b, radius)
+            } else if i < self.capacity {
+                ([0.0; 3], 1.0)
+            } else {
+                match i - self.capacity {
+                    0 => ([1.0, 0.0, 0.0], hi[0]),
+                    1 => ([-1.0, 0.0, 0.0], -lo[0]),
+                    2 => ([0.0, 1.0, 0.0], beta * hi[1]),
+                    3 => ([0.0, -1.0, 0.0], -beta * lo[1]),
+                    4 => ([0.0, 0.0, -1.0], 0.0),
+                    _ => ([0.0, 0.0, 1.0], r2),
+                }
+            };
+            for j in 0..self.nvar {
+                self.a_nz[j * self.m + i] = y[j];
+            }
+            self.b[i] = rhs;
+        }
+        let updated = self.solver.update_A(&self.a_nz).and_then(|_| self.solver.update_b(&self.b));
+        if updated.is_err() {
+            return QpSolution {
+                status: SolverStatus::NumericalError,
+                z: [0.0; 2],
+                s: 0.0,
+                iterations: 0,
+                solve_time_us: start.elapsed().as_secs_f64() * 1e6,
+                trivial: false,
+            };
+        }
+        self.solver.solve();
+        let sol = &self.solver.solution;
+        let x = |j: usize| sol.x.get(j).copied().unwrap_or(0.0);
+        let mut y = [x(0), x(1)];
+        if self.nvar == 2 && matches!(sol.status, SolverStatus::Solved | SolverStatus::AlmostSolved) {
+            if let Some(p) = polish(&self.a_nz, &self.b, self.m, &sol.s, y) {
+                y = p;
+            }
+        }
+        let mut z = [y[0], y[1] / beta];
+        let mut s = if self.nvar == 3 { x(2) / self.sigma } else { 0.0 };
+        if !(z[0].is_finite() && z[1].is_finite() && s.is_finite()) {
+            z = [0.0; 2];
+            s = 0.0;
+        }
+        QpSolution {
+            status: sol.status,
+            z,
+            s,
+            iterations: sol.iterations,
+            solve_time_us: start.elapsed().as_secs_f64() * 1e6,
+            trivial: false,
+        }
+    }
+}
+
+/// Rows whose slack is at most this (unit rows in y) are candidates for the active set.
+const POLISH_CANDIDATE_SLACK: f64 = 1e-5;
+/// Candidate rows examined (pairs among them): enough for every non-degenerate 2-D optimum.
+const POLISH_CANDIDATES: usize = 8;
+/// Primal and dual tolerance of the exact KKT check.
+const POLISH_TOL: f64 = 1e-12;
+
+/// Exact optimum from Clarabel's near-active rows (2 variables, cost 1/2 |y|^2): for y = 0, the projection onto
+/// each candidate row and the vertex of each candidate pair, accept the first that satisfies the KKT
+/// conditions to POLISH_TOL (primal feasible in every row, multipliers >= 0). Since the problem is
+/// convex, such a point is the optimum; None keeps Clarabel's point. Allocates nothing.
+fn polish(a_nz: &[f64], b: &[f64], m: usize, slack: &[f64], y_ipm: [f64; 2]) -> Option<[f64; 2]> {
+    let row = |i: usize| ([a_nz[i], a_nz[m + i]], b[i]);
+    // The POLISH_CANDIDATES rows of smallest slack, duplicates skipped (kept sorted by slack).
+    let mut cand = [usize::MAX; POLISH_CANDIDATES];
+    let mut n = 0;
+    for (i, s) in slack.iter().enumerate().take(m) {
+        let (a, bi) = row(i);
+        if *s > POLISH_CANDIDATE_SLACK || (a[0] == 0.0 && a[1] == 0.0) {
+            continue;
+        }
+        let duplicate = cand[..n].iter().any(|&c| {
+            let (ac, bc) = row(c);
+            (ac[0] - a[0]).abs() <= 1e-15 && (ac[1] - a[1]).abs() <= 1e-15 && (bc - bi).abs() <= 1e-15 * (1.0 + bi.abs())
+        });
+        if duplicate {
+            continue;
+        }
+        let mut k = n.min(POLISH_CANDIDATES - 1);
+        if n == POLISH_CANDIDATES && slack[cand[k]] <= *s {
+            continue;
+        }
+        while k > 0 && slack[cand[k - 1]] > *s {
+            cand[k] = cand[k - 1];
+            k -= 1;
+        }
+        cand[k] = i;
+        n = (n + 1).min(POLISH_CANDIDATES);
+    }
+    let feasible = |y: [f64; 2]| (0..m).all(|i| {
+        let (a, bi) = row(i);
+        a[0] * y[0] + a[1] * y[1] - bi <= POLISH_TOL * (1.0 + bi.abs())
+    });
+    let close = |y: [f64; 2]| (y[0] - y_ipm[0]).hypot(y[1] - y_ipm[1]) <= 1e-4 * (1.0 + y_ipm[0].hypot(y_ipm[1]));
+    // No active row: the unconstrained optimum y = 0.
+    if feasible([0.0, 0.0]) && close([0.0, 0.0]) {
+        return Some([0.0, 0.0]);
+    }
+    if n == 0 {
+        return None;
+    }
+    // One active row: y = a b (unit a), multiplier -b >= 0.
+    for &i in &cand[..n] {
+        let (a, bi) = row(i);
+        let y = [a[0] * bi, a[1] * bi];
+        if -bi >= -POLISH_TOL && feasible(y) && close(y) {
+            return Some(y);
+        }
+    }
+    // Two active rows: the vertex, multipliers from A^T lambda = -y.
+    for p in 0..n {
+        for q in p + 1..n {
+            let (ai, bi) = row(cand[p]);
+            let (aj, bj) = row(cand[q]);
+            let det = ai[0] * aj[1] - ai[1] * aj[0];
+            if det.abs() < 1e-9 {
+                continue;
+            }
+            let y = [(bi * aj[1] - bj * ai[1]) / det, (ai[0] * bj - aj[0] * bi) / det];
+            let li = (-y[0] * aj[1] + y[1] * aj[0]) / det;
+            let lj = (-ai[0] * y[1] + ai[1] * y[0]) / det;
+            if li >= -POLISH_TOL && lj >= -POLISH_TOL && feasible(y) && close(y) {
+                return Some(y);
+            }
+        }
+    }
+    None
+}
+
+/// Instances of growing capacity (built once), so that a tick with few relevant rows solves a small
+/// problem: Clarabel's work per iteration grows linearly with the row count, placeholders included.
+/// Rows that hold everywhere in the box (`b >= |a| R`, R the box's circumscribed radius, no slack
+/// needed) are dropped before the solve; they cannot change the optimum or the verdict.
+pub struct TieredQp {
+    tiers: Vec<TwoVarQp>,
+    scratch: Vec<QpRow>,
+}
+
+impl TieredQp {
+    /// Instances for up to `capacity` rows: capacities 9, 33, 129, ... (x4 + 1) and `capacity` itself.
+    pub fn new(capacity: usize, beta: f64, slack_weight: Option<f64>, settings: &QpSolverSettings) -> Result<Self, String> {
+        let mut tiers = Vec::new();
+        let mut c = 9;
+        while c < capacity {
+            tiers.push(TwoVarQp::new(c, beta, slack_weight, settings)?);
+            c = 4 * (c - 1) + 1;
+        }
+        tiers.push(TwoVarQp::new(capacity, beta, slack_weight, settings)?);
+        Ok(Self { tiers, scratch: Vec::with_capacity(capacity) })
+    }
+
+    /// Largest row count accepted.
+    pub fn capacity(&self) -> usize {
+        self.tiers.last().map_or(0, TwoVarQp::capacity)
+    }
+
+    /// Solves with the smallest instance that holds the rows not redundant in the box.
+    pub fn solve(&mut self, rows: &[QpRow], lo: [f64; 2], hi: [f64; 2]) -> QpSolution {
+        let radius = lo[0].abs().max(hi[0].abs()).hypot(lo[1].abs().max(hi[1].abs()));
+        self.scratch.clear();
+        for r in rows.iter().take(self.scratch.capacity()) {
+            let redundant = r.b.is_finite() && r.b >= r.a[0].hypot(r.a[1]) * radius;
+            if !redundant {
+                self.scratch.push(*r);
+            }
+        }
+        let n = self.scratch.len();
+        match self.tiers.iter_mut().find(|t| t.capacity() >= n) {
+            Some(t) => t.solve(&self.scratch, lo, hi),
+            None => QpSolution { status: SolverStatus::NumericalError, z: [0.0; 2], s: 0.0, iterations: 0, solve_time_us: 0.0, trivial: false },
+        }
+    }
+}
+
+/// Unit row in y with its right-hand side; zero, non-finite and out-of-box rows become constant rows of
+/// the same verdict within a box of circumscribed radius `radius`.
+fn normalise(y: [f64; 3], b: f64, radius: f64) -> ([f64; 3], f64) {
+    let norm = (y[0] * y[0] + y[1] * y[1] + y[2] * y[2]).sqrt();
+    if !(norm.is_finite() && b.is_finite()) {
+        return ([0.0; 3], -1.0);
+    }
+    let rhs = if norm > 0.0 { b / norm } else { f64::INFINITY.copysign(if b >= 0.0 { 1.0 } else { -1.0 }) };
+    if !rhs.is_finite() || rhs.abs() > radius {
+        return ([0.0; 3], if rhs >= 0.0 { 1.0 } else { -1.0 });
+    }
+    ([y[0] / norm, y[1] / norm, y[2] / norm], rhs)
+}

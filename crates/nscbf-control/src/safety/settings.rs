@@ -1,0 +1,186 @@
+//! `[controller.safety]`: every parameter of the safety layer, defaulted, validated in one place.
+
+use serde::Deserialize;
+
+use super::alpha::PANDA_K_C;
+use super::qp::QpSolverSettings;
+use crate::error::SettingsError;
+
+/// Which obstacle velocity enters d/dt d_i.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ObstacleMotion {
+    /// d_dot = n^T (J qd - v_o): the relative velocity of Fig. 1 (default).
+    #[default]
+    Relative,
+    /// d_dot = n^T J qd: the paper's (31)/(33) as printed, for reproduction.
+    Still,
+}
+
+/// What to do when the QP (45) has no accepted solution.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InfeasiblePolicy {
+    /// z = [-k_n, 0]: the null-space spring is switched off, the nominal damping kept (default).
+    #[default]
+    Shutdown,
+    /// Re-solve with a slack on the barrier rows (cost slack_weight s^2); shutdown if that fails too.
+    Slack,
+}
+
+/// The energy tank of (38)-(43) (`[controller.safety.tank]`).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TankSettings {
+    /// T at reset (J), in [delta, max].
+    pub initial: f64,
+    /// delta, the least energy the tank may hold (J), > 0.
+    pub delta: f64,
+    /// Cap (J): energy dissipated beyond it is not stored.
+    pub max: f64,
+}
+
+impl Default for TankSettings {
+    fn default() -> Self {
+        Self { initial: 1.0, delta: 0.01, max: 2.0 }
+    }
+}
+
+/// All settings of the safety layer (`[controller.safety]`).
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SafetySettings {
+    /// a_br of (31): the braking acceleration (m/s^2), > 0.
+    pub a_br: f64,
+    /// gamma of dh/dt >= -gamma sign(h)|h|^omega, > 0.
+    pub gamma: f64,
+    /// omega of the class-K term, > 0 (fractional allowed).
+    pub omega: f64,
+    /// Extra distance added to D_s,i = r_r,i + r_o (m), >= 0.
+    pub margin: f64,
+    /// `"relative"` (default) or `"still"` (the paper's J qd only).
+    pub obstacle_motion: ObstacleMotion,
+    /// Bound on the obstacle's acceleration (m/s^2), >= 0; 0 assumes constant velocity. Tightens b_BF,i by
+    /// d_i times the bound.
+    pub obstacle_accel_bound: f64,
+    /// Include the closest point's sliding along the segment in d''(docs/safety.md); false = the paper.
+    pub sliding_correction: bool,
+    /// Floor of sqrt|2 a_br (d_i - D_s,i)| in the a_br d_dot / sqrt term (m/s), > 0.
+    pub sqrt_floor: f64,
+    /// Rows with h_i above this are relaxed to `0 <= 1` (m/s); infinity keeps all rows.
+    pub activation_h: f64,
+    /// Rows with d_i above this are relaxed (m); infinity keeps all rows.
+    pub activation_distance: f64,
+    /// alpha as this fraction of the bound (19), in (0, 1).
+    pub alpha_fraction: f64,
+    /// k_C of (19)-(20), >= 0; default the Panda estimate [`PANDA_K_C`].
+    pub k_c: f64,
+    /// The energy tank.
+    pub tank: TankSettings,
+    /// Positivity margin: k_n + dk_n >= eps_k (Nm/rad), > 0.
+    pub eps_k: f64,
+    /// Positivity margin: d_n + dd_n >= eps_d (Nms/rad), > 0.
+    pub eps_d: f64,
+    /// Upper bound on k_n + dk_n (Nm/rad), > eps_k; also keeps the QP bounded.
+    pub k_max: f64,
+    /// Upper bound on d_n + dd_n (Nms/rad), > eps_d; also keeps the QP bounded.
+    pub d_max: f64,
+    /// beta of W_z = diag(1, beta) (28): cost 1/2 (dk^2 + beta^2 dd^2), > 0.
+    pub beta: f64,
+    /// `"shutdown"` (default) or `"slack"`.
+    pub infeasible: InfeasiblePolicy,
+    /// Weight w of the slack cost w s^2 (s in m/s^2 of dh/dt), > 0.
+    pub slack_weight: f64,
+    /// Clarabel's limits and tolerances.
+    pub solver: QpSolverSettings,
+}
+
+impl Default for SafetySettings {
+    fn default() -> Self {
+        Self {
+            a_br: 1.0,
+            gamma: 10.0,
+            omega: 1.0,
+            margin: 0.0,
+            obstacle_motion: ObstacleMotion::Relative,
+            obstacle_accel_bound: 0.0,
+            sliding_correction: true,
+            sqrt_floor: 1e-2,
+            activation_h: f64::INFINITY,
+            activation_distance: f64::INFINITY,
+            alpha_fraction: 0.5,
+            k_c: PANDA_K_C,
+            tank: TankSettings::default(),
+            eps_k: 0.1,
+            eps_d: 0.1,
+            k_max: 1000.0,
+            d_max: 200.0,
+            beta: 1.0,
+            infeasible: InfeasiblePolicy::Shutdown,
+            slack_weight: 100.0,
+            solver: QpSolverSettings::default(),
+        }
+    }
+}
+
+fn positive(key: &str, v: f64) -> Result<(), SettingsError> {
+    if v > 0.0 && v.is_finite() {
+        Ok(())
+    } else {
+        Err(SettingsError::new(key, format!("must be finite and > 0, got {v}")))
+    }
+}
+
+fn non_negative(key: &str, v: f64) -> Result<(), SettingsError> {
+    if v >= 0.0 && v.is_finite() {
+        Ok(())
+    } else {
+        Err(SettingsError::new(key, format!("must be finite and >= 0, got {v}")))
+    }
+}
+
+impl SafetySettings {
+    /// Checks every range; the error's key is relative to `[controller.safety]` (e.g. `tank.initial`).
+    pub fn validate(&self) -> Result<(), SettingsError> {
+        positive("a_br", self.a_br)?;
+        positive("gamma", self.gamma)?;
+        positive("omega", self.omega)?;
+        non_negative("margin", self.margin)?;
+        non_negative("obstacle_accel_bound", self.obstacle_accel_bound)?;
+        positive("sqrt_floor", self.sqrt_floor)?;
+        if self.activation_h.is_nan() {
+            return Err(SettingsError::new("activation_h", "must be a number (infinity keeps all rows)"));
+        }
+        if !(self.activation_distance > 0.0) {
+            return Err(SettingsError::new("activation_distance", format!("must be > 0, got {}", self.activation_distance)));
+        }
+        if !(self.alpha_fraction > 0.0 && self.alpha_fraction < 1.0) {
+            return Err(SettingsError::new("alpha_fraction", format!("must be in (0, 1), got {}", self.alpha_fraction)));
+        }
+        non_negative("k_c", self.k_c)?;
+        positive("tank.delta", self.tank.delta)?;
+        positive("tank.max", self.tank.max)?;
+        if !(self.tank.max >= self.tank.delta) {
+            return Err(SettingsError::new("tank.max", format!("must be >= tank.delta = {}, got {}", self.tank.delta, self.tank.max)));
+        }
+        if !(self.tank.initial >= self.tank.delta && self.tank.initial <= self.tank.max) {
+            return Err(SettingsError::new(
+                "tank.initial",
+                format!("must be in [tank.delta, tank.max] = [{}, {}], got {}", self.tank.delta, self.tank.max, self.tank.initial),
+            ));
+        }
+        positive("eps_k", self.eps_k)?;
+        positive("eps_d", self.eps_d)?;
+        positive("k_max", self.k_max)?;
+        positive("d_max", self.d_max)?;
+        if !(self.k_max > self.eps_k) {
+            return Err(SettingsError::new("k_max", format!("must be > eps_k = {}, got {}", self.eps_k, self.k_max)));
+        }
+        if !(self.d_max > self.eps_d) {
+            return Err(SettingsError::new("d_max", format!("must be > eps_d = {}, got {}", self.eps_d, self.d_max)));
+        }
+        positive("beta", self.beta)?;
+        positive("slack_weight", self.slack_weight)?;
+        self.solver.validate()
+    }
+}

@@ -1,0 +1,66 @@
+//! The energy tank (38)-(43) over one control period, and its row in z.
+//!
+//! T_f = T_s + dt P_D - P_K dt with P_D = (d_n + dd_n)/2 w^2, w = v_N - alpha Z dq (scalar for r = 1),
+//! P_K dt = 1/2 |dq|^2 (dk_n(t_f) - dk_n(t_s)). Lowering dk_n or raising dd_n never empties the tank,
+//! which is what `repair` and the shutdown fallback rely on.
+
+use super::qp::QpRow;
+
+/// The tank's terms at one tick (everything but z).
+#[derive(Debug, Clone, Copy)]
+pub struct TankTick {
+    /// T(t_s) (J).
+    pub energy: f64,
+    /// dk_n(t_s), the stiffness variation applied at the previous tick.
+    pub dk_prev: f64,
+    /// 1/2 |dq|^2.
+    pub half_dq2: f64,
+    /// dt/2 w^2.
+    pub half_dt_w2: f64,
+    /// Nominal d_n.
+    pub d_n: f64,
+    /// delta, the minimum energy (J).
+    pub delta: f64,
+}
+
+impl TankTick {
+    /// The terms for energy `energy`, previous dk `dk_prev`, |dq|^2, w, dt.
+    pub fn new(energy: f64, dk_prev: f64, dq2: f64, w: f64, dt: f64, d_n: f64, delta: f64) -> Self {
+        Self { energy, dk_prev, half_dq2: 0.5 * dq2, half_dt_w2: 0.5 * dt * w * w, d_n, delta }
+    }
+
+    /// (41)-(43): A_T z <= b_T, i.e. T_f >= delta.
+    pub fn row(&self) -> QpRow {
+        QpRow {
+            a: [self.half_dq2, -self.half_dt_w2],
+            b: self.d_n * self.half_dt_w2 + self.half_dq2 * self.dk_prev + self.energy - self.delta,
+            slack: 0.0,
+        }
+    }
+
+    /// T_f for the applied z (before the cap).
+    pub fn energy_after(&self, z: [f64; 2]) -> f64 {
+        self.energy + (self.d_n + z[1]) * self.half_dt_w2 - self.half_dq2 * (z[0] - self.dk_prev)
+    }
+
+    /// Lowers dk_n just enough that T_f >= delta holds exactly in floating point (the QP's answer is
+    /// feasible only to its tolerance). Returns z unchanged when it already holds. Needs d_n + dd_n >= 0.
+    pub fn repair(&self, z: [f64; 2]) -> [f64; 2] {
+        if self.energy_after(z) >= self.delta || !(self.half_dq2 > 0.0) {
+            return z;
+        }
+        let room = self.energy - self.delta + (self.d_n + z[1]) * self.half_dt_w2;
+        let mut dk = (self.dk_prev + room / self.half_dq2).min(z[0]);
+        // Step down ulp by ulp-scaled amounts until the inequality holds as computed.
+        let mut step = f64::EPSILON * dk.abs().max(1.0);
+        for _ in 0..64 {
+            if self.energy_after([dk, z[1]]) >= self.delta {
+                return [dk, z[1]];
+            }
+            dk -= step;
+            step *= 2.0;
+        }
+        // Unreachable for finite data (dk_prev alone keeps T_f >= T_s >= delta); stay safe anyway.
+        [self.dk_prev.min(z[0]), z[1]]
+    }
+}

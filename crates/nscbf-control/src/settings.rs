@@ -1,0 +1,388 @@
+//! Controller settings: the scenario's `[controller]` table. Built in one of two ways, JSON
+//! (`ControllerSettings::from_json`, what the Python harness sends) or the builder, and both end in the
+//! one `validate()`, so an existing `ControllerSettings` is always a valid one.
+
+use std::fmt;
+use std::str::FromStr;
+
+use serde::Deserialize;
+
+use crate::controller::safety_api::SafetySettings;
+use crate::error::SettingsError;
+
+/// Which controller runs (paper Sec. V, Fig. 4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Variant {
+    /// The method: null-space impedance with the safety QP varying k_n and d_n (`"ns_qp"`).
+    #[default]
+    NsQp,
+    /// Null-space impedance with constant k_n, d_n; barriers are evaluated but not applied (`"no_qp"`).
+    NoQp,
+    /// No null-space torque at all (`"no_ns"`).
+    NoNs,
+}
+
+impl Variant {
+    /// All variants, in the order the harness runs them for `--variant all`.
+    pub const ALL: [Variant; 3] = [Variant::NsQp, Variant::NoQp, Variant::NoNs];
+
+    /// The settings/CLI spelling: `"ns_qp"`, `"no_qp"` or `"no_ns"`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Variant::NsQp => "ns_qp",
+            Variant::NoQp => "no_qp",
+            Variant::NoNs => "no_ns",
+        }
+    }
+}
+
+impl fmt::Display for Variant {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl FromStr for Variant {
+    type Err = SettingsError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Variant::ALL
+            .into_iter()
+            .find(|v| v.as_str() == s)
+            .ok_or_else(|| SettingsError::new("variant", format!("unknown variant {s:?}, expected ns_qp, no_qp or no_ns")))
+    }
+}
+
+/// Settings of the q_D solver for (16) (`[controller.q_desired]`).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct QDesiredSettings {
+    /// Newton iterations per tick at most (the solve is warm-started, 1-3 are typical).
+    pub max_iterations: usize,
+    /// Convergence tolerance on the pose residual (m and rad) and on the stationarity |Z (q_D - q_mid)| (rad).
+    pub tolerance: f64,
+    /// Largest joint step of one iteration, infinity norm (rad); longer steps are scaled down.
+    pub step_limit: f64,
+}
+
+impl Default for QDesiredSettings {
+    fn default() -> Self {
+        Self { max_iterations: 10, tolerance: 1e-10, step_limit: 0.3 }
+    }
+}
+
+/// All settings of the controller. Fields are private: construct with [`ControllerSettings::from_json`] or
+/// [`ControllerSettings::builder`], both of which validate. Joint torque and velocity limits come from the
+/// model, the control period `dt` is given to `Controller::new`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControllerSettings {
+    variant: Variant,
+    cartesian_stiffness: [f64; 6],
+    cartesian_damping: [f64; 6],
+    nullspace_stiffness: f64,
+    nullspace_damping: f64,
+    q_desired: QDesiredSettings,
+    torque_limit_scale: f64,
+    torque_rate_limit: f64,
+    max_obstacles: usize,
+    safety: SafetySettings,
+}
+
+/// Largest obstacle capacity accepted (the safety QP has one row per capsule and obstacle point).
+const MAX_OBSTACLES_LIMIT: usize = 256;
+
+impl Default for ControllerSettings {
+    /// The defaults (see each builder method for the reason of its value).
+    fn default() -> Self {
+        Self {
+            variant: Variant::NsQp,
+            cartesian_stiffness: [600.0, 600.0, 600.0, 50.0, 50.0, 50.0],
+            cartesian_damping: [100.0, 100.0, 100.0, 6.0, 6.0, 6.0],
+            nullspace_stiffness: 10.0,
+            nullspace_damping: 3.5,
+            q_desired: QDesiredSettings::default(),
+            torque_limit_scale: 1.0,
+            torque_rate_limit: 1000.0,
+            max_obstacles: 32,
+            safety: SafetySettings::default(),
+        }
+    }
+}
+
+impl ControllerSettings {
+    /// A builder starting from the defaults.
+    pub fn builder() -> ControllerSettingsBuilder {
+        ControllerSettingsBuilder { inner: Self::default() }
+    }
+
+    /// Parses the `[controller]` table as JSON (missing keys take their defaults) and validates it.
+    /// Unknown keys, wrong types and impossible values give a [`SettingsError`] whose key is the dotted
+    /// path below `[controller]`, e.g. `q_desired.tolerance` or `cartesian_stiffness[3]`.
+    pub fn from_json(json: &str) -> Result<Self, SettingsError> {
+        let de = &mut serde_json::Deserializer::from_str(json);
+        let settings: Self = serde_path_to_error::deserialize(de).map_err(|e| {
+            let key = e.path().to_string();
+            // The path of a root-level error prints as "."; report it as the table itself.
+            let key = if key == "." { String::new() } else { key };
+            SettingsError::new(key, e.into_inner().to_string())
+        })?;
+        settings.validate()?;
+        Ok(settings)
+    }
+
+    /// Checks every value; the error names the first impossible one.
+    pub fn validate(&self) -> Result<(), SettingsError> {
+        for (name, values, what) in [
+            ("cartesian_stiffness", &self.cartesian_stiffness, "stiffness"),
+            ("cartesian_damping", &self.cartesian_damping, "damping"),
+        ] {
+            for (i, &x) in values.iter().enumerate() {
+                if !(x.is_finite() && x >= 0.0) {
+                    return Err(SettingsError::new(format!("{name}[{i}]"), format!("{what} must be finite and >= 0, got {x}")));
+                }
+            }
+        }
+        // Lemma III.1 and the positivity constraints (44) need k_n > 0 and d_n > 0.
+        positive("nullspace_stiffness", self.nullspace_stiffness)?;
+        positive("nullspace_damping", self.nullspace_damping)?;
+        let qd = &self.q_desired;
+        if !(1..=1000).contains(&qd.max_iterations) {
+            return Err(SettingsError::new("q_desired.max_iterations", format!("must be in 1..=1000, got {}", qd.max_iterations)));
+        }
+        positive("q_desired.tolerance", qd.tolerance)?;
+        positive("q_desired.step_limit", qd.step_limit)?;
+        let s = self.torque_limit_scale;
+        if !(s.is_finite() && s > 0.0 && s <= 1.0) {
+            return Err(SettingsError::new("torque_limit_scale", format!("must be in (0, 1], got {s}")));
+        }
+        positive("torque_rate_limit", self.torque_rate_limit)?;
+        if self.max_obstacles > MAX_OBSTACLES_LIMIT {
+            return Err(SettingsError::new(
+                "max_obstacles",
+                format!("must be <= {MAX_OBSTACLES_LIMIT}, got {}", self.max_obstacles),
+            ));
+        }
+        self.safety
+            .validate()
+            .map_err(|e| SettingsError::new(format!("safety.{}", e.key), e.reason))
+    }
+
+    /// Which controller runs.
+    pub fn variant(&self) -> Variant {
+        self.variant
+    }
+    /// Diagonal of K in (14): N/m for x, y, z, then Nm/rad about x, y, z (world frame).
+    pub fn cartesian_stiffness(&self) -> &[f64; 6] {
+        &self.cartesian_stiffness
+    }
+    /// Diagonal of D in (14): Ns/m x3, Nms/rad x3.
+    pub fn cartesian_damping(&self) -> &[f64; 6] {
+        &self.cartesian_damping
+    }
+    /// Nominal null-space stiffness k_n of (15), Nm/rad (with |Z| = 1).
+    pub fn nullspace_stiffness(&self) -> f64 {
+        self.nullspace_stiffness
+    }
+    /// Nominal null-space damping d_n of (15), Nms/rad, acting on v_N (with |Z| = 1).
+    pub fn nullspace_damping(&self) -> f64 {
+        self.nullspace_damping
+    }
+    /// The q_D solver's settings.
+    pub fn q_desired(&self) -> &QDesiredSettings {
+        &self.q_desired
+    }
+    /// Fraction of the model's tau_max used as the saturation limit, in (0, 1].
+    pub fn torque_limit_scale(&self) -> f64 {
+        self.torque_limit_scale
+    }
+    /// Largest change of the commanded torque per second on each joint (Nm/s).
+    pub fn torque_rate_limit(&self) -> f64 {
+        self.torque_rate_limit
+    }
+    /// Obstacle points per tick the controller is built for (storage is allocated once).
+    pub fn max_obstacles(&self) -> usize {
+        self.max_obstacles
+    }
+    /// The safety layer's settings (`[controller.safety]`).
+    pub fn safety(&self) -> &SafetySettings {
+        &self.safety
+    }
+}
+
+fn positive(key: &str, x: f64) -> Result<(), SettingsError> {
+    if x.is_finite() && x > 0.0 {
+        Ok(())
+    } else {
+        Err(SettingsError::new(key, format!("must be finite and > 0, got {x}")))
+    }
+}
+
+/// Builder for [`ControllerSettings`]; every field starts at its default, `build()` validates.
+#[derive(Debug, Clone)]
+pub struct ControllerSettingsBuilder {
+    inner: ControllerSettings,
+}
+
+impl ControllerSettingsBuilder {
+    /// Default `ns_qp`.
+    pub fn variant(mut self, v: Variant) -> Self {
+        self.inner.variant = v;
+        self
+    }
+    /// Default [600, 600, 600, 50, 50, 50] (N/m, Nm/rad): the usual Panda Cartesian impedance gains.
+    pub fn cartesian_stiffness(mut self, k: [f64; 6]) -> Self {
+        self.inner.cartesian_stiffness = k;
+        self
+    }
+    /// Default [100, 100, 100, 6, 6, 6] (Ns/m, Nms/rad), not 2 sqrt(K) of a unit mass ([49 x3, 14 x3]).
+    /// The Panda's task-space inertia Lambda = (J M^-1 J^T)^-1 has translational eigenvalues of ~4 .. 12 kg
+    /// (median min .. max near q_mid) and rotational ones from 0.0067 kg m^2 (the hand about the flange
+    /// axis) to ~0.5 kg m^2. A damper is explicit at 1 kHz, so dt eig(M^-1 J^T D J) must stay < 2 for
+    /// stability and < 1 not to ring: 14 Nms/rad gives 2.1 (chatter, held only by the rate limiter);
+    /// 6 Nms/rad gives 0.91 everywhere. Damping ratios for K = [600 x3, 50 x3]: 0.6 .. 1.0 in translation,
+    /// >= 0.6 in rotation (median heavy axis).
+    pub fn cartesian_damping(mut self, d: [f64; 6]) -> Self {
+        self.inner.cartesian_damping = d;
+        self
+    }
+    /// Default 10 Nm/rad.
+    pub fn nullspace_stiffness(mut self, k_n: f64) -> Self {
+        self.inner.nullspace_stiffness = k_n;
+        self
+    }
+    /// Default 3.5 Nms/rad: with k_n = 10 the null-space mode M_N s'' + d_n s' + k_n s = 0 is at least
+    /// critically damped for M_N <= d_n^2 / (4 k_n) = 0.31 kg m^2, which covers the Panda's M_N = Z M Z^T
+    /// (|Z| = 1) on more than 99 % of uniformly random configurations.
+    pub fn nullspace_damping(mut self, d_n: f64) -> Self {
+        self.inner.nullspace_damping = d_n;
+        self
+    }
+    /// Default 10.
+    pub fn q_desired_max_iterations(mut self, n: usize) -> Self {
+        self.inner.q_desired.max_iterations = n;
+        self
+    }
+    /// Default 1e-10.
+    pub fn q_desired_tolerance(mut self, tol: f64) -> Self {
+        self.inner.q_desired.tolerance = tol;
+        self
+    }
+    /// Default 0.3 rad.
+    pub fn q_desired_step_limit(mut self, step: f64) -> Self {
+        self.inner.q_desired.step_limit = step;
+        self
+    }
+    /// Default 1.0.
+    pub fn torque_limit_scale(mut self, s: f64) -> Self {
+        self.inner.torque_limit_scale = s;
+        self
+    }
+    /// Default 1000 Nm/s (the Panda's limit).
+    pub fn torque_rate_limit(mut self, r: f64) -> Self {
+        self.inner.torque_rate_limit = r;
+        self
+    }
+    /// Default 32.
+    pub fn max_obstacles(mut self, n: usize) -> Self {
+        self.inner.max_obstacles = n;
+        self
+    }
+    /// Default: the safety layer's defaults.
+    pub fn safety(mut self, s: SafetySettings) -> Self {
+        self.inner.safety = s;
+        self
+    }
+    /// Validates and returns the settings.
+    pub fn build(self) -> Result<ControllerSettings, SettingsError> {
+        self.inner.validate()?;
+        Ok(self.inner)
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    fn err(json: &str) -> SettingsError {
+        match ControllerSettings::from_json(json) {
+            Ok(_) => panic!("{json} was accepted"),
+            Err(e) => e,
+        }
+    }
+
+    #[test]
+    fn defaults_are_valid_and_empty_json_gives_them() {
+        let s = ControllerSettings::from_json("{}").unwrap();
+        let d = ControllerSettings::builder().build().unwrap();
+        assert_eq!(s.nullspace_damping(), d.nullspace_damping());
+        assert_eq!(s.cartesian_stiffness(), d.cartesian_stiffness());
+        assert_eq!(s.variant(), Variant::NsQp);
+    }
+
+    #[test]
+    fn json_values_arrive() {
+        let s = ControllerSettings::from_json(
+            r#"{"variant": "no_ns", "nullspace_stiffness": 20, "q_desired": {"max_iterations": 5},
+                "cartesian_damping": [1, 2, 3, 4, 5, 6]}"#,
+        )
+        .unwrap();
+        assert_eq!(s.variant(), Variant::NoNs);
+        assert_eq!(s.nullspace_stiffness(), 20.0);
+        assert_eq!(s.q_desired().max_iterations, 5);
+        assert_eq!(s.q_desired().tolerance, 1e-10);
+        assert_eq!(s.cartesian_damping(), &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+    }
+
+    #[test]
+    fn unknown_keys_are_named() {
+        assert_eq!(err(r#"{"nullspace_stifness": 1}"#).key, "nullspace_stifness");
+        let e = err(r#"{"q_desired": {"tolerence": 1e-9}}"#);
+        assert_eq!(e.key, "q_desired.tolerence");
+        assert!(e.reason.contains("unknown field"), "{e}");
+    }
+
+    #[test]
+    fn wrong_types_are_named() {
+        assert_eq!(err(r#"{"nullspace_damping": "high"}"#).key, "nullspace_damping");
+        assert_eq!(err(r#"{"q_desired": {"max_iterations": 2.5}}"#).key, "q_desired.max_iterations");
+        assert_eq!(err(r#"{"cartesian_stiffness": [1, 2, 3]}"#).key, "cartesian_stiffness");
+        assert_eq!(err(r#"{"cartesian_stiffness": [1, 2, 3, "x", 5, 6]}"#).key, "cartesian_stiffness[3]");
+        assert_eq!(err(r#"{"variant": "fast"}"#).key, "variant");
+        assert_eq!(err("3").key, "");
+    }
+
+    #[test]
+    fn impossible_values_are_named() {
+        assert_eq!(err(r#"{"nullspace_stiffness": -1}"#).key, "nullspace_stiffness");
+        assert_eq!(err(r#"{"nullspace_damping": 0}"#).key, "nullspace_damping");
+        assert_eq!(err(r#"{"cartesian_stiffness": [1, 2, 3, 4, -5, 6]}"#).key, "cartesian_stiffness[4]");
+        assert_eq!(err(r#"{"torque_limit_scale": 1.5}"#).key, "torque_limit_scale");
+        assert_eq!(err(r#"{"torque_rate_limit": 0}"#).key, "torque_rate_limit");
+        assert_eq!(err(r#"{"q_desired": {"max_iterations": 0}}"#).key, "q_desired.max_iterations");
+        assert_eq!(err(r#"{"q_desired": {"step_limit": -0.1}}"#).key, "q_desired.step_limit");
+        assert_eq!(err(r#"{"max_obstacles": 100000}"#).key, "max_obstacles");
+    }
+
+    #[test]
+    fn builder_validates_like_json() {
+        let e = ControllerSettings::builder().nullspace_stiffness(-3.0).build().unwrap_err();
+        assert_eq!(e.key, "nullspace_stiffness");
+        let e = ControllerSettings::builder().cartesian_damping([0.0, 0.0, f64::NAN, 0.0, 0.0, 0.0]).build().unwrap_err();
+        assert_eq!(e.key, "cartesian_damping[2]");
+        let e = ControllerSettings::builder().q_desired_tolerance(0.0).build().unwrap_err();
+        assert_eq!(e.key, "q_desired.tolerance");
+    }
+
+    #[test]
+    fn variant_round_trips() {
+        for v in Variant::ALL {
+            assert_eq!(v.as_str().parse::<Variant>().unwrap(), v);
+            let json = format!(r#"{{"variant": "{v}"}}"#);
+            assert_eq!(ControllerSettings::from_json(&json).unwrap().variant(), v);
+        }
+        assert_eq!("NS_QP".parse::<Variant>().unwrap_err().key, "variant");
+    }
+}
