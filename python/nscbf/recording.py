@@ -1,0 +1,375 @@
+"""Reads an nscbf MCAP recording back into numpy arrays, and rebuilds from it the per-tick series that
+`nscbf.metrics.compute_metrics` takes, so that a recording's metrics can be recomputed from the file alone.
+
+    rec = read_recording("recordings/join_boxes.mcap")
+    rec["/safety"]["h"]             # (N, n_capsules), JSON null -> NaN
+    rec["/safety"].time             # (N,) log time in s
+    rec.metadata["run"]["variant"]  # MCAP metadata records
+    rec.log                         # /log entries (time, level, message)
+    metrics = compute_metrics(series_for_metrics(rec), **metrics_params(rec))
+
+One linear pass over the file's records (`mcap.stream_reader.StreamReader`, the PyPI `mcap` reader),
+the same for a finished file and for one whose writer was killed (no summary, no footer, last chunk cut):
+the scan stops at the first record it cannot read and keeps everything before it (`Recording.complete`
+tells which case it was, `Recording.problem` why the scan stopped). A file that is not MCAP at all is a
+RecordingError. JSON channels are decoded with `json`; `/log` (protobuf, foxglove.Log) with
+`mcap_protobuf`; the other protobuf channels (/tf, /scene) are kept as times only.
+
+Field names of the channels live in one table, SERIES, below.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+from mcap.exceptions import EndOfFile
+from mcap.records import Channel, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap_protobuf.decoder import DecoderFactory
+
+from nscbf.errors import NscbfError
+
+#: Per-tick series name -> (topic, JSON path in the message; "a.b" for nested objects). The one place
+#: that knows the channels' field names (docs/recording.md lists them).
+SERIES: dict[str, tuple[str, str]] = {
+    "t": ("/truth", "t"),
+    "q": ("/joint_states", "position"),
+    "qd": ("/joint_states", "velocity"),
+    "tau": ("/controller", "tau"),
+    "tip_position": ("/truth", "tip_position"),
+    "tip_quat": ("/truth", "tip_quat"),
+    "ref_position": ("/truth", "ref_position"),
+    "ref_quat": ("/truth", "ref_quat"),
+    "surface": ("/truth", "surface"),
+    "centre": ("/truth", "centre"),
+    "closing": ("/truth", "closing"),
+    "h": ("/truth", "h"),
+    "truth_h_min": ("/truth", "h_min"),
+    "contacts": ("/truth", "contacts"),
+    "ctrl_h_min": ("/safety", "h_min"),
+    "qp_active": ("/safety", "qp_active"),
+    "qp_infeasible": ("/safety", "infeasible"),
+    "tank": ("/safety", "tank"),
+    "dk_n": ("/safety", "dk_n"),
+    "dd_n": ("/safety", "dd_n"),
+    "k_applied": ("/safety", "k_applied"),
+    "d_applied": ("/safety", "d_applied"),
+    "torque_saturated": ("/controller", "torque_saturated"),
+    "rate_limited": ("/controller", "rate_limited"),
+    "k_n": ("/controller", "k_n"),
+    "d_n": ("/controller", "d_n"),
+    "q_mid_dist": ("/controller", "q_mid_dist"),
+}
+
+#: Series the runner stores as booleans (the channel carries a count or a flag).
+BOOLEAN_SERIES = frozenset({"qp_active", "qp_infeasible", "torque_saturated", "rate_limited"})
+
+#: What `compute_metrics` reads (see nscbf.metrics).
+METRICS_SERIES = ("t", "q", "tip_position", "tip_quat", "ref_position", "ref_quat", "surface", "centre",
+                  "closing", "contacts", "ctrl_h_min", "qp_active", "qp_infeasible", "tank",
+                  "torque_saturated", "rate_limited")
+
+#: Metadata record with compute_metrics' parameters: a_br, safety_distance (JSON list), q_mid (JSON list).
+METRICS_RECORD = "metrics"
+
+#: Protobuf topics decoded into Python objects (the others keep their times only).
+DECODED_PROTOBUF = ("/log",)
+
+
+class RecordingError(NscbfError, ValueError):
+    """A file that cannot be read as an nscbf recording; the message names the file."""
+
+
+@dataclass
+class Topic:
+    """One channel's messages in log-time order: `time` (s) and, for JSON channels, one array per field
+    (nested objects flattened as "a.b"; numbers and null -> float arrays with NaN, per-capsule lists ->
+    (N, n) arrays, strings -> str arrays)."""
+
+    name: str
+    schema: str
+    encoding: str
+    log_time_ns: np.ndarray
+    fields: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def time(self) -> np.ndarray:
+        """Log time of each message (s)."""
+        return self.log_time_ns / 1e9
+
+    def __len__(self) -> int:
+        return int(self.log_time_ns.size)
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        try:
+            return self.fields[key]
+        except KeyError:
+            raise KeyError(f"{self.name} has no field {key!r} (fields: {', '.join(sorted(self.fields))})") from None
+
+
+@dataclass(frozen=True)
+class LogEntry:
+    """A /log message."""
+
+    t: float
+    level: str
+    message: str
+    name: str
+
+
+@dataclass
+class Recording:
+    """An MCAP recording read back. `complete` is False for a file without footer (a killed run);
+    `problem` says where and why the scan stopped early."""
+
+    path: Path
+    metadata: dict[str, dict[str, str]]
+    topics: dict[str, Topic]
+    log: list[LogEntry]
+    complete: bool
+    problem: str | None = None
+
+    def __getitem__(self, topic: str) -> Topic:
+        try:
+            return self.topics[topic]
+        except KeyError:
+            raise KeyError(f"{self.path}: no channel {topic} (channels: {', '.join(sorted(self.topics))})") from None
+
+    @property
+    def scenario(self) -> str:
+        """The scenario's name (metadata), else the file name without a trailing -<variant>."""
+        name = self.metadata.get("scenario", {}).get("name")
+        if name:
+            return name
+        stem = self.path.stem
+        variant = self.metadata.get("run", {}).get("variant")
+        return stem[: -len(variant) - 1] if variant and stem.endswith(f"-{variant}") else stem
+
+    @property
+    def variant(self) -> str:
+        """The controller variant (metadata), else the file name's -<variant> suffix, else "unknown"."""
+        v = self.metadata.get("run", {}).get("variant")
+        if v:
+            return v
+        stem = self.path.stem
+        return next((s for s in ("ns_qp", "no_qp", "no_ns") if stem.endswith(f"-{s}")), "unknown")
+
+    @property
+    def links(self) -> list[str]:
+        """Names of the capsules in the order of the /truth arrays."""
+        raw = self.metadata.get("truth", {}).get("links")
+        return list(json.loads(raw)) if raw else []
+
+
+def read_recording(path: str | Path) -> Recording:
+    """Reads every record of an MCAP file (see the module doc); RecordingError if it is not one."""
+    path = Path(path)
+    try:
+        f = open(path, "rb")
+    except OSError as e:
+        raise RecordingError(f"{path}: cannot open: {e.strerror or e}") from None
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    messages: dict[int, list[Message]] = defaultdict(list)
+    metadata: dict[str, dict[str, str]] = {}
+    complete, problem, seen = False, None, 0
+    with f:
+        records = StreamReader(f).records
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                break
+            except EndOfFile:
+                if seen == 0:
+                    raise RecordingError(f"{path}: not an MCAP file (empty or shorter than its magic)") from None
+                problem = f"the file ends inside a record after {seen} records (a killed run)"
+                break
+            except Exception as e:  # anything the reader raises on a cut or corrupt tail
+                if seen == 0:
+                    raise RecordingError(f"{path}: not an MCAP file ({type(e).__name__}: {e})") from None
+                problem = f"unreadable after {seen} records: {type(e).__name__}: {e}"
+                break
+            seen += 1
+            if isinstance(record, Message):
+                messages[record.channel_id].append(record)
+            elif isinstance(record, Channel):
+                channels[record.id] = record
+            elif isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Metadata):
+                metadata[record.name] = dict(record.metadata)
+            elif isinstance(record, Footer):
+                complete = True
+
+    topics: dict[str, Topic] = {}
+    log: list[LogEntry] = []
+    factory = DecoderFactory()
+    for cid, msgs in messages.items():
+        ch = channels.get(cid)
+        if ch is None:  # its channel record was in the lost tail: cannot happen for a message before it
+            continue
+        msgs.sort(key=lambda m: m.log_time)
+        schema = schemas.get(ch.schema_id)
+        topic = Topic(ch.topic, schema.name if schema else "", ch.message_encoding,
+                      np.array([m.log_time for m in msgs], dtype=np.int64))
+        if ch.message_encoding == "json":
+            topic.fields = _columns(_decode_json(path, ch.topic, msgs))
+        elif ch.topic in DECODED_PROTOBUF and ch.message_encoding == "protobuf":
+            decode = factory.decoder_for(ch.message_encoding, schema)
+            if decode is not None:
+                for m in msgs:
+                    d = decode(m.data)
+                    log.append(LogEntry(m.log_time / 1e9, _enum_name(d, "level"), d.message, d.name))
+        topics[ch.topic] = topic
+    log.sort(key=lambda e: e.t)
+    return Recording(path, metadata, topics, log, complete, problem)
+
+
+def _enum_name(msg: Any, field_name: str) -> str:
+    value = getattr(msg, field_name)
+    enum = msg.DESCRIPTOR.fields_by_name[field_name].enum_type.values_by_number.get(value)
+    return enum.name if enum is not None else str(value)
+
+
+def _decode_json(path: Path, topic: str, msgs: list[Message]) -> list[dict[str, Any]]:
+    out = []
+    for m in msgs:
+        try:
+            out.append(json.loads(m.data))
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise RecordingError(f"{path}: {topic} at t = {m.log_time / 1e9:.3f} s: not JSON ({e})") from None
+    return out
+
+
+def _flatten(doc: dict[str, Any], prefix: str, out: dict[str, Any]) -> None:
+    for k, v in doc.items():
+        if isinstance(v, dict):
+            _flatten(v, f"{prefix}{k}.", out)
+        else:
+            out[f"{prefix}{k}"] = v
+
+
+def _columns(docs: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    """Per field, one array over the messages (a field missing in a message counts as null)."""
+    rows = []
+    for d in docs:
+        flat: dict[str, Any] = {}
+        _flatten(d, "", flat)
+        rows.append(flat)
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    return {k: _array([r.get(k) for r in rows]) for k in keys}
+
+
+def _array(values: list[Any]) -> np.ndarray:
+    """Numbers, bools, strings and rectangular lists of them as a typed array; null -> NaN; anything
+    ragged as an object array."""
+    try:
+        a = np.asarray(values)
+    except ValueError:  # ragged
+        a = np.empty(len(values), dtype=object)
+        a[:] = values
+        return a
+    if a.dtype == object:
+        try:
+            return np.array(values, dtype=float)
+        except (TypeError, ValueError):
+            return a
+    return a
+
+
+# ---- series for the metrics -----------------------------------------------------------------------
+
+def aligned_series(rec: Recording, names: Iterable[str], *, missing_ok: bool = False) -> dict[str, np.ndarray]:
+    """The named SERIES at the ticks present in every topic they come from (a killed run may end in
+    the middle of a tick), row i at time series["t"][i]. Raises RecordingError naming the topic and
+    field of a series the recording lacks, unless missing_ok (then it is left out)."""
+    names = list(dict.fromkeys(["t", *names]))
+    sources: dict[str, tuple[str, str]] = {}
+    missing = []
+    for n in names:
+        topic, key = SERIES[n]
+        if topic in rec.topics and key in rec.topics[topic].fields:
+            sources[n] = (topic, key)
+        else:
+            missing.append(f"{n} ({topic}.{key})")
+    if "t" not in sources or (missing and not missing_ok):
+        raise RecordingError(f"{rec.path}: the recording has no {', '.join(missing)}")
+    topics = sorted({topic for topic, _ in sources.values()})
+    common = rec[topics[0]].log_time_ns
+    for tp in topics[1:]:
+        common = np.intersect1d(common, rec[tp].log_time_ns, assume_unique=True)
+    out: dict[str, np.ndarray] = {}
+    for n, (topic, key) in sources.items():
+        tp = rec[topic]
+        a = tp[key][np.searchsorted(tp.log_time_ns, common)]
+        out[n] = a.astype(bool) if n in BOOLEAN_SERIES else a
+    return out
+
+
+def series_for_metrics(rec: Recording) -> dict[str, np.ndarray]:
+    """Exactly the per-tick arrays compute_metrics takes (python/nscbf/metrics.py), from the recording.
+    For a recording whose /truth channel lacks the task reference (older runner), ref_position and
+    ref_quat are rebuilt from its scenario file (the runner's own trajectory code, deterministic)."""
+    s = aligned_series(rec, METRICS_SERIES, missing_ok=True)
+    if "ref_position" not in s or "ref_quat" not in s:
+        ref = _scenario_context(rec)["trajectory"].sample(s["t"])
+        s["ref_position"], s["ref_quat"] = ref.position, ref.quat
+    lacking = [n for n in METRICS_SERIES if n not in s]
+    if lacking:
+        raise RecordingError(f"{rec.path}: the recording has no "
+                             + ", ".join(f"{n} ({'.'.join(SERIES[n])})" for n in lacking))
+    return {n: s[n] for n in METRICS_SERIES}
+
+
+def metrics_params(rec: Recording) -> dict[str, Any]:
+    """compute_metrics' keyword arguments (a_br, safety_distance, q_mid, dt) for this recording: from the
+    metadata record METRICS_RECORD when the runner wrote it, else rebuilt from the scenario file."""
+    sc_meta = rec.metadata.get("scenario", {})
+    try:
+        dt = 1.0 / int(sc_meta["control_rate_hz"])
+    except (KeyError, ValueError, ZeroDivisionError):
+        raise RecordingError(f"{rec.path}: metadata scenario.control_rate_hz missing or not an integer") from None
+    md = rec.metadata.get(METRICS_RECORD, {})
+    if {"a_br", "safety_distance", "q_mid"} <= md.keys():
+        try:
+            return {"a_br": float(md["a_br"]), "safety_distance": np.asarray(json.loads(md["safety_distance"]), float),
+                    "q_mid": np.asarray(json.loads(md["q_mid"]), float), "dt": dt}
+        except (ValueError, TypeError) as e:
+            raise RecordingError(f"{rec.path}: metadata {METRICS_RECORD}: {e}") from None
+    ctx = _scenario_context(rec)
+    return {"a_br": ctx["a_br"], "safety_distance": ctx["safety_distance"], "q_mid": ctx["q_mid"], "dt": dt}
+
+
+_CONTEXT: dict[tuple[str, str], dict[str, Any]] = {}
+
+
+def _scenario_context(rec: Recording) -> dict[str, Any]:
+    """Fallback for recordings that lack the reference or the metrics metadata: the scenario file named in
+    the metadata, loaded as the runner loads it (cached per file and variant)."""
+    from nscbf import runner, scenario as scn
+
+    file = rec.metadata.get("scenario", {}).get("file", "")
+    key = (file, rec.variant)
+    if key in _CONTEXT:
+        return _CONTEXT[key]
+    if not file or not Path(file).is_file():
+        raise RecordingError(f"{rec.path}: the recording lacks the task reference or the '{METRICS_RECORD}' "
+                             f"metadata, and its scenario file {file!r} is not there to rebuild them")
+    sc = scn.load(file)
+    model = scn.load_model(sc)
+    controller = scn.make_controller(sc, model, rec.variant if rec.variant != "unknown" else "ns_qp")
+    radii = np.array([c["radius"] for c in model.capsules()])
+    ctx = {
+        "trajectory": runner.task_trajectory(sc, model),
+        "a_br": float(runner.controller_settings(controller, sc)["safety"]["a_br"]),
+        "safety_distance": radii + sc.head.radius,
+        "q_mid": np.asarray(model.q_mid),
+    }
+    _CONTEXT[key] = ctx
+    return ctx

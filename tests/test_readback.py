@@ -1,0 +1,156 @@
+"""Reading a recording back: the metrics recomputed from the MCAP alone equal those the runner wrote (and
+the per-tick series equal the runner's in-memory ones), and a file cut in the middle (a killed run)
+still yields its earlier ticks."""
+
+import json
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from nscbf import runner
+from nscbf.metrics import compute_metrics, main_task_deviation
+from nscbf.recording import (METRICS_SERIES, RecordingError, metrics_params, read_recording,
+                             series_for_metrics)
+
+REPO = Path(__file__).resolve().parent.parent
+#: Long enough for the head to reach the elbow (t = 1.0 s in join_boxes) and the QP to act.
+DURATION = 1.5
+#: Metrics-file keys that the recording cannot reproduce (identity, wall clock) or that need two runs.
+NOT_FROM_ONE_RECORDING = {"scenario", "variant", "seed", "scenario_file", "wall_s", "steps_per_wall_s", "links",
+                          "main_task_deviation_m", "main_task_deviation_rad", "error"}
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(type(v))
+
+
+def to_toml(doc: dict[str, Any], prefix: str = "") -> str:
+    """Enough TOML for a scenario: tables of scalars, arrays and inline tables, nested tables."""
+    scalars = [f"{k} = {_toml_value(v)}" for k, v in doc.items() if not isinstance(v, dict)]
+    text = (f"[{prefix}]\n" if prefix else "") + "".join(s + "\n" for s in scalars)
+    for k, v in doc.items():
+        if isinstance(v, dict):
+            text += "\n" + to_toml(v, f"{prefix}.{k}" if prefix else k)
+    return text
+
+
+def short_scenario(folder: Path, duration: float = DURATION) -> Path:
+    """scenarios/join_boxes.toml cut to its first `duration` seconds (waypoints after it dropped)."""
+    doc = tomllib.loads((REPO / "scenarios" / "join_boxes.toml").read_text())
+    doc["scenario"]["duration"] = duration
+    doc["robot"]["urdf"] = str(REPO / "models" / "panda.urdf")
+    for table in ("task", "head"):
+        doc[table]["waypoints"] = [w for w in doc[table]["waypoints"] if w["t"] <= duration]
+    path = folder / "join_boxes_short.toml"
+    path.write_text(to_toml(doc))
+    return path
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory) -> dict[str, runner.EpisodeResult]:
+    folder = tmp_path_factory.mktemp("readback")
+    results = runner.run(short_scenario(folder), variant="all", out_dir=folder, progress=False)
+    assert all(r.error is None for r in results), [r.error for r in results]
+    return {r.variant: r for r in results}
+
+
+@pytest.fixture(scope="module")
+def episode(episodes) -> runner.EpisodeResult:
+    return episodes["ns_qp"]
+
+
+def test_series_read_back_equal_the_runners(episode) -> None:
+    rec = read_recording(episode.mcap_path)
+    assert rec.complete and rec.problem is None
+    series = series_for_metrics(rec)
+    assert set(series) == set(METRICS_SERIES)
+    for name in METRICS_SERIES:
+        a, b = series[name], episode.series[name]
+        assert a.shape == b.shape, name
+        # JSON numbers are written shortest-round-trip (ryu / repr), so the values are bit-identical.
+        assert np.array_equal(a, b), (name, np.max(np.abs(a.astype(float) - b.astype(float))))
+
+
+@pytest.mark.parametrize("variant", ["ns_qp", "no_qp", "no_ns"])
+def test_metrics_recomputed_from_the_mcap_equal_the_metrics_file(episodes, variant) -> None:
+    episode = episodes[variant]
+    written = json.loads(episode.metrics_path.read_text())
+    rec = read_recording(episode.mcap_path)
+    assert rec.variant == variant
+    again = compute_metrics(series_for_metrics(rec), **metrics_params(rec))
+    # every key of the metrics file is either recomputed or known not to come from one recording
+    assert set(written) - set(again) <= NOT_FROM_ONE_RECORDING, set(written) - set(again)
+    assert set(again) <= set(written)
+    if variant == "ns_qp":
+        assert written["qp_active_ticks"] > 0, "the short scenario should make the QP act"
+    worst = 0.0
+    for key, value in again.items():
+        w = written[key]
+        if key == "qp_active_intervals":
+            assert value == w, key  # same tick times, exactly
+        elif isinstance(value, bool) or isinstance(w, bool):
+            assert value == w, key
+        elif isinstance(value, int):
+            assert value == w, key
+        elif value is None or w is None:
+            assert value is None and w is None, (key, value, w)
+        else:
+            assert math.isfinite(value), key
+            worst = max(worst, abs(value - w))
+            assert abs(value - w) <= 1e-9, (key, value, w)
+    print(f"{variant}: largest metric difference MCAP vs metrics file: {worst:.3g}")
+
+
+def test_main_task_deviation_from_the_mcaps_equals_the_metrics_file(episodes) -> None:
+    base = series_for_metrics(read_recording(episodes["no_qp"].mcap_path))
+    for v in ("ns_qp", "no_ns"):
+        written = json.loads(episodes[v].metrics_path.read_text())
+        dev_m, dev_rad = main_task_deviation(series_for_metrics(read_recording(episodes[v].mcap_path)), base)
+        assert dev_m == written["main_task_deviation_m"] and dev_rad == written["main_task_deviation_rad"], v
+
+
+def test_a_cut_file_yields_its_earlier_ticks(episode, tmp_path) -> None:
+    full = read_recording(episode.mcap_path)
+    data = episode.mcap_path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    part = read_recording(cut)
+    assert not part.complete and part.problem
+    a, b = series_for_metrics(part), series_for_metrics(full)
+    n, total = a["t"].size, b["t"].size
+    # the recorder writes chunks of <= 128 KiB, so at most the chunk open at the cut is lost
+    assert total // 4 <= n < total, (n, total)
+    for name in METRICS_SERIES:
+        assert np.array_equal(a[name], b[name][:n]), name
+    assert part.log == full.log[: len(part.log)] and part.log[0].message.startswith("episode start")
+    assert part.metadata == full.metadata
+    # metrics of the part are computable and bounded by the whole's
+    m = compute_metrics(a, **metrics_params(part))
+    assert m["steps"] == n and m["h_min"] >= compute_metrics(b, **metrics_params(full))["h_min"]
+
+
+@pytest.mark.parametrize("content", [b"", b"\x89MC", b"not an mcap file at all, just text\n" * 10])
+def test_a_file_that_is_not_mcap_is_an_error_naming_it(tmp_path, content) -> None:
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(content)
+    with pytest.raises(RecordingError, match="bad.mcap: not an MCAP file"):
+        read_recording(bad)
+
+
+def test_a_missing_file_is_an_error_naming_it(tmp_path) -> None:
+    with pytest.raises(RecordingError, match="none.mcap: cannot open"):
+        read_recording(tmp_path / "none.mcap")
