@@ -70,9 +70,21 @@ def capsule_distances(model: RobotModel, q: F64, points: F64) -> dict[str, F64]:
     point-to-segment distances, "n" (n_caps,k,3) unit directions rho - p, and "J" (n_caps,k,3,7) the Jacobians of
     rho held fixed on the capsule's link. Capsule order is model.capsules()."""
 
-def barrier_rows(controller: Controller) -> dict[str, F64]:
-    """The last tick's barrier rows in torque space and in z: A_bf (rows,7), b_bf (rows,), A_z (rows,2), b_z (rows,),
-    plus h (rows,), d (rows,), dd (rows,) the predicted d/dt of h for the applied torque is A_bf.u <= b_bf's LHS."""
+def barrier_rows(controller: Controller) -> dict[str, Any]:
+    """The last tick's barrier rows (32)-(34), capsule-major (row = capsule * k + obstacle): A_bf (rows,7),
+    b_bf, kappa (= d_i gamma sign(h)|h|^omega), A_z (rows,2), b_z, h, d, gap (d - D_s), d_dot, rho (rows,3),
+    n (rows,3), and per row capsule, obstacle, interior, inside, floored. For a gravity-compensated input u,
+    the rows predict d_i dh_i/dt = -A_bf u + b_bf - kappa."""
+
+def barrier_rows_at(model: RobotModel, q: F64, qd: F64, obstacles: F64,
+                    settings: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The same rows at any state (q, qd) for obstacles (k,7), with the [controller.safety] settings given
+    (defaults otherwise); the null-space columns are zero (no controller state)."""
+
+def solve_qp_instance(a: F64, b: F64, beta: float = 1.0, lo: F64 | None = None,
+                      hi: F64 | None = None) -> tuple[str, tuple[float, float]]:
+    """One QP (45): min 1/2 (z0^2 + beta^2 z1^2) s.t. a z <= b, lo <= z <= hi, by the safety layer's Clarabel
+    code; returns (status, z)."""
 
 class Controller:
     def __init__(self, model: RobotModel, settings: dict[str, Any], dt: float = 0.001) -> None:

@@ -274,6 +274,11 @@ impl Controller {
         Telemetry { nominal: &self.nominal, safety: self.safety.telemetry() }
     }
 
+    /// The safety layer (its last tick's barrier rows, tank, settings).
+    pub fn safety(&self) -> &SafetyLayer {
+        &self.safety
+    }
+
     /// The model workspace at the last step's (q, qd) (or the reset configuration).
     pub fn data(&self) -> &RobotData {
         &self.data

@@ -8,12 +8,13 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use nscbf_control::safety::capsule::{point_kinematics, ClosestPoint, WorldSegment};
-use nscbf_control::safety::{BarrierInput, QpRow, QpSolverSettings, SafetyLayer, SafetySettings, TwoVarQp};
+use nscbf_control::safety::{BarrierInput, BarrierRow, QpRow, QpSolverSettings, SafetyLayer, SafetySettings, TwoVarQp};
 use nscbf_control::Obstacle;
 use nscbf_model::{Mat3x7, Mat6x7, Mat7, RobotData, Vec7};
 
 use crate::convert::{rows, vector};
 use crate::error::{guard, value_error};
+use crate::controller::PyController;
 use crate::model::PyRobotModel;
 
 /// Closest points, distances, directions and point Jacobians of every capsule to every point (k, 3).
@@ -120,16 +121,29 @@ fn barrier_rows_at<'py>(
         });
         Ok(layer.rows().to_vec())
     })?;
+    rows_dict(py, &rows)
+}
+
+/// The controller's last tick's barrier rows (capsule-major), as `barrier_rows_at` returns them.
+#[pyfunction]
+fn barrier_rows<'py>(py: Python<'py>, controller: PyRef<'_, PyController>) -> PyResult<Bound<'py, PyDict>> {
+    rows_dict(py, controller.inner().safety().rows())
+}
+
+/// The rows as numpy arrays.
+fn rows_dict<'py>(py: Python<'py>, rows: &[BarrierRow]) -> PyResult<Bound<'py, PyDict>> {
     let m = rows.len();
     let a_bf = Array2::from_shape_fn((m, 7), |(i, k)| rows[i].a_bf[k]);
-    let col = |f: &dyn Fn(&nscbf_control::safety::BarrierRow) -> f64| Array1::from_iter(rows.iter().map(f));
-    let vec3 = |f: &dyn Fn(&nscbf_control::safety::BarrierRow) -> Vector3<f64>| {
+    let col = |f: &dyn Fn(&BarrierRow) -> f64| Array1::from_iter(rows.iter().map(f));
+    let vec3 = |f: &dyn Fn(&BarrierRow) -> Vector3<f64>| {
         Array2::from_shape_fn((m, 3), |(i, k)| f(&rows[i])[k])
     };
     let out = PyDict::new(py);
     out.set_item("A_bf", a_bf.to_pyarray(py))?;
     out.set_item("b_bf", col(&|r| r.b_bf).to_pyarray(py))?;
     out.set_item("kappa", col(&|r| r.kappa).to_pyarray(py))?;
+    out.set_item("A_z", Array2::from_shape_fn((m, 2), |(i, k)| rows[i].a_z[k]).to_pyarray(py))?;
+    out.set_item("b_z", col(&|r| r.b_z).to_pyarray(py))?;
     out.set_item("h", col(&|r| r.h).to_pyarray(py))?;
     out.set_item("d", col(&|r| r.d).to_pyarray(py))?;
     out.set_item("gap", col(&|r| r.gap).to_pyarray(py))?;
@@ -182,6 +196,7 @@ fn solve_qp_instance<'py>(
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(capsule_distances, m)?)?;
     m.add_function(wrap_pyfunction!(barrier_rows_at, m)?)?;
+    m.add_function(wrap_pyfunction!(barrier_rows, m)?)?;
     m.add_function(wrap_pyfunction!(solve_qp_instance, m)?)?;
     Ok(())
 }

@@ -326,7 +326,9 @@ impl SafetyLayer {
         let mut iterations = 0;
         let mut solve_time_us = 0.0;
         let mut slack = 0.0;
-        let shutdown = [-k_n, 0.0];
+        // Safety shutdown of the null-space motion: spring off; the damper stays at least nominal and keeps
+        // any increase the QP applied last tick (braking harder never drains the tank).
+        let shutdown = [-k_n, if self.dd_prev.is_finite() { self.dd_prev.max(0.0) } else { 0.0 }];
         let mut z = [0.0; 2];
         if input.apply_qp {
             let sol = self.qp.solve(&self.qp_rows, lo, hi);

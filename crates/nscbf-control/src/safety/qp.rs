@@ -14,6 +14,9 @@
 //! is redundant inside the box, `0 <= -1` if it excludes the whole box); so is a zero row. This keeps the
 //! data small and the verdict exact.
 
+// `!(x > 0.0)` on purpose: a NaN must fail the check.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use std::time::Instant;
 
 use clarabel::algebra::CscMatrix;
@@ -240,8 +243,8 @@ impl TwoVarQp {
                     _ => ([0.0, 0.0, 1.0], r2),
                 }
             };
-            for j in 0..self.nvar {
-                self.a_nz[j * self.m + i] = y[j];
+            for (j, yj) in y.iter().enumerate().take(self.nvar) {
+                self.a_nz[j * self.m + i] = *yj;
             }
             self.b[i] = rhs;
         }

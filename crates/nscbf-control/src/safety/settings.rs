@@ -1,5 +1,8 @@
 //! `[controller.safety]`: every parameter of the safety layer, defaulted, validated in one place.
 
+// `!(x > 0.0)` on purpose: a NaN must fail the check.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use serde::Deserialize;
 
 use super::alpha::PANDA_K_C;
@@ -21,7 +24,8 @@ pub enum ObstacleMotion {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum InfeasiblePolicy {
-    /// z = [-k_n, 0]: the null-space spring is switched off, the nominal damping kept (default).
+    /// z = [-k_n, max(dd_prev, 0)]: the null-space spring is switched off, the damping kept at the larger of
+    /// the nominal and the last applied one (default).
     #[default]
     Shutdown,
     /// Re-solve with a slack on the barrier rows (cost slack_weight s^2); shutdown if that fails too.
@@ -52,7 +56,7 @@ impl Default for TankSettings {
 pub struct SafetySettings {
     /// a_br of (31): the braking acceleration (m/s^2), > 0.
     pub a_br: f64,
-    /// gamma of dh/dt >= -gamma sign(h)|h|^omega, > 0.
+    /// gamma of dh/dt >= -gamma sign(h)|h|^omega (1/s for omega = 1), > 0. Default 2: see docs/safety.md.
     pub gamma: f64,
     /// omega of the class-K term, > 0 (fractional allowed).
     pub omega: f64,
@@ -99,7 +103,7 @@ impl Default for SafetySettings {
     fn default() -> Self {
         Self {
             a_br: 1.0,
-            gamma: 10.0,
+            gamma: 2.0,
             omega: 1.0,
             margin: 0.0,
             obstacle_motion: ObstacleMotion::Relative,

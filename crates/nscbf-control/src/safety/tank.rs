@@ -4,6 +4,9 @@
 //! P_K dt = 1/2 |dq|^2 (dk_n(t_f) - dk_n(t_s)). Lowering dk_n or raising dd_n never empties the tank,
 //! which is what `repair` and the shutdown fallback rely on.
 
+// `!(x > 0.0)` on purpose: a NaN must fail the check.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use super::qp::QpRow;
 
 /// The tank's terms at one tick (everything but z).

@@ -217,10 +217,8 @@ fn qp_matches_exact_enumeration_on_random_instances() {
                 assert!(sol.accepted(), "case {case}: feasible instance, Clarabel says {:?}; rows {rows:?} lo {lo:?} hi {hi:?} beta {beta}", sol.status);
                 assert!(t.accepted(), "case {case}: tiered says {:?} ({} it) vs {:?} ({} it); rows {rows:?} lo {lo:?} hi {hi:?} beta {beta}", t.status, t.iterations, sol.status, sol.iterations);
                 almost += usize::from(sol.status == clarabel::solver::SolverStatus::AlmostSolved);
-                for other in [t.z] {
-                    let f = 0.5 * (other[0] * other[0] + beta * beta * other[1] * other[1]);
-                    assert!((f - f_star).abs() / f_star.max(1.0) <= 1e-7 && max_violation(&all, other) <= 1e-9, "case {case}: tiered {other:?}");
-                }
+                let ft = 0.5 * (t.z[0] * t.z[0] + beta * beta * t.z[1] * t.z[1]);
+                assert!((ft - f_star).abs() / f_star.max(1.0) <= 1e-7 && max_violation(&all, t.z) <= 1e-9, "case {case}: tiered {:?}", t.z);
                 let f = 0.5 * (sol.z[0] * sol.z[0] + beta * beta * sol.z[1] * sol.z[1]);
                 let err = (f - f_star).abs() / f_star.max(1.0);
                 let viol = max_violation(&all, sol.z);
@@ -516,7 +514,7 @@ fn point_jacobian_of_the_closest_point_matches_finite_differences() {
 fn qdd(model: &RobotModel, data: &mut RobotData, q: &Vec7, qd: &Vec7, u: &Vec7) -> Vec7 {
     model.update(data, q, qd);
     let rhs = u - data.coriolis * qd;
-    data.mass.clone().cholesky().map(|c| c.solve(&rhs)).unwrap_or_else(Vec7::zeros)
+    data.mass.cholesky().map(|c| c.solve(&rhs)).unwrap_or_else(Vec7::zeros)
 }
 
 fn rk4(model: &RobotModel, data: &mut RobotData, q: &Vec7, qd: &Vec7, u: &Vec7, dt: f64) -> (Vec7, Vec7) {
