@@ -1,0 +1,148 @@
+"""The `nscbf` command (also `python -m nscbf`).
+
+Exit codes: 0 success, 1 an episode failed (the recording ends with an error /log entry), 2 bad input
+(scenario file, key or argument; nothing is written). Errors go to stderr as `nscbf: error: ...`.
+Subcommands register themselves in SUBCOMMANDS (issue 4 adds `check` and `report` there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any, Callable, NoReturn, Sequence
+
+from nscbf.errors import ScenarioError
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+
+DESCRIPTION = """\
+nscbf: a MuJoCo-in-the-loop testbed for null-space compliance variation with safety control barrier
+functions (SCBF) on a 7-DoF Franka Panda. A scenario file (TOML) scripts the robot's Cartesian task
+and the operator's head; the Rust controller runs at 1 kHz against the MuJoCo plant and every episode
+is recorded to MCAP (open it in Foxglove) with ground-truth metrics in JSON."""
+
+EPILOG = """\
+exit codes: 0 success, 1 an episode failed, 2 bad input (file, key or argument).
+Run `nscbf run --help` for what a run writes."""
+
+RUN_DESCRIPTION = """\
+Run a scenario closed-loop and record it.
+
+Writes, for one variant:
+  DIR/<name>.mcap           the recording: /tf, /scene, /joint_states, /controller, /safety, /truth, /log
+  DIR/<name>.metrics.json   metrics on MuJoCo's true state (h_min, d_min_m, ttc_s, qp_active_intervals, ...)
+and for --variant all, DIR/<name>-<variant>.mcap and DIR/<name>-<variant>.metrics.json for each of
+no_qp, ns_qp and no_ns, plus main_task_deviation_m/_rad of each against no_qp.
+<name> is the scenario's [scenario] name. Existing files of the same name are replaced.
+
+Variants: ns_qp = the method (safety QP varies null-space stiffness and damping); no_qp = constant
+null-space stiffness and damping; no_ns = no null-space torque at all."""
+
+RUN_EPILOG = """\
+exit codes: 0 every episode ran to its end; 1 an episode failed (instability, bad torque, controller
+error: the recording ends with an error /log entry and the metrics file has an "error" key);
+2 bad input (unreadable or invalid scenario, unknown key, q0 outside the joint limits, bad
+controller setting, bad argument), reported before anything is written."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with errors as `nscbf: error: ...` (exit 2), whatever the subcommand."""
+
+    def error(self, message: str) -> NoReturn:
+        sys.stderr.write(f"nscbf: error: {message}\n")
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_BAD_INPUT)
+
+
+def _add_run(sub: Any) -> None:
+    p = sub.add_parser("run", help="run a scenario and record it (MCAP + metrics JSON)",
+                       description=RUN_DESCRIPTION, epilog=RUN_EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("scenario", metavar="SCENARIO", help="scenario file (TOML), e.g. scenarios/join_boxes.toml")
+    p.add_argument("--out", metavar="DIR", default="recordings",
+                   help="output folder, created if missing (default: recordings)")
+    p.add_argument("--variant", choices=["ns_qp", "no_qp", "no_ns", "all"], default="ns_qp",
+                   help="controller variant, or all three (default: ns_qp)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no summary table")
+    p.set_defaults(func=_cmd_run)
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from nscbf.runner import run
+
+    results = run(args.scenario, variant=args.variant, out_dir=args.out, progress=not args.quiet)
+    if not args.quiet:
+        print(summary_table([r.metrics for r in results]))
+        for r in results:
+            print(f"wrote {r.mcap_path} and {r.metrics_path}")
+    failed = [r for r in results if r.error is not None]
+    for r in failed:
+        print(f"nscbf: error: episode {r.variant} failed: {r.error} (see {r.mcap_path})", file=sys.stderr)
+    return EXIT_FAILED if failed else EXIT_OK
+
+
+#: name -> (adds the subparser). Each subparser sets `func(args) -> exit code`.
+SUBCOMMANDS: dict[str, Callable[[Any], None]] = {"run": _add_run}
+
+SUMMARY_COLUMNS = (
+    ("variant", "variant", "{}"),
+    ("steps", "steps", "{}"),
+    ("wall_s", "wall s", "{:.2f}"),
+    ("task_error_final_m", "task err mm", "mm"),
+    ("q_mid_dist_max", "|q-q_mid| max", "{:.3f}"),
+    ("h_min", "h_min", "{:.3f}"),
+    ("h_min_t", "at s", "{:.3f}"),
+    ("d_min_m", "D_min m", "{:.3f}"),
+    ("ttc_s", "TTC s", "{:.2f}"),
+    ("qp_infeasible_ticks", "infeasible", "{}"),
+    ("contacts", "contacts", "{}"),
+    ("main_task_deviation_m", "dev mm", "mm"),
+)
+
+
+def summary_table(rows: Sequence[dict[str, Any]]) -> str:
+    """A fixed-width table of the main metrics, one row per episode."""
+    header = [title for _, title, _ in SUMMARY_COLUMNS]
+    body = []
+    for m in rows:
+        cells = []
+        for key, _, fmt in SUMMARY_COLUMNS:
+            v = m.get(key)
+            if v is None:
+                cells.append("-")
+            elif fmt == "mm":
+                cells.append(f"{1000 * v:.3f}")
+            else:
+                cells.append(fmt.format(v))
+        body.append(cells)
+    widths = [max(len(r[i]) for r in [header, *body]) for i in range(len(header))]
+    lines = ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in [header, *body]]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="nscbf", description=DESCRIPTION, epilog=EPILOG,
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(title="commands", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    for add in SUBCOMMANDS.values():
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit code (console script `nscbf`, and `python -m nscbf`)."""
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except ScenarioError as e:
+        print(f"nscbf: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("nscbf: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,158 @@
+"""Episode metrics from per-tick series, as a pure function of arrays that the recording also carries
+(the /truth, /joint_states and /controller channels), so that they can be recomputed from an MCAP.
+
+Series (row i belongs to the tick at time t[i]; L links in the order of the model's capsules):
+    t (N,)                 simulation time of the tick (s)
+    q (N, 7)               true joint positions (rad)
+    tip_position (N, 3)    true tip position (MuJoCo), tip_quat (N, 4) [w, x, y, z]
+    ref_position (N, 3)    task reference, ref_quat (N, 4)
+    surface (N, L)         signed distance between MuJoCo's head sphere and the capsule (mj_geomDistance), m
+    centre (N, L)          head centre to the closest point of the link segment, |Delta rho_i|, m
+    closing (N, L)         d/dt of centre (relative velocity along the normal), m/s
+    contacts (N,)          head-robot contacts in MuJoCo at the tick
+    ctrl_h_min (N,)        the controller's own h_min
+    qp_active (N,), qp_infeasible (N,), torque_saturated (N,), rate_limited (N,)  booleans
+    tank (N,)              energy tank T (J)
+
+Definitions (docs/scenarios.md repeats them):
+- h_i = sgn(D_i - D_s,i) sqrt(2 a_br |D_i - D_s,i|) + dD_i/dt, D_s,i = r_link,i + r_o: the paper's (31)
+  with the relative velocity, evaluated on MuJoCo's true state; the signed root continues it below D_s.
+  r_o is the head's protective radius (head.radius); the physical sphere that MuJoCo collides may be
+  smaller (head.contact_radius), so D < D_s (inside the protective distance) need not mean contact.
+- d_min_m: min over time and links of D_i (the paper's D_min, head centre to the link's segment);
+  d_surface_min_m the same for the surface distance (negative: penetration).
+- ttc_s: at the highest-risk instant (argmin of h_min), for the link with the smallest h: the time
+  until the physical surfaces touch at the current closing speed (surface distance / closing speed),
+  null when that link is not closing or already touching.
+- qp_active_intervals: [[start, end], ...] where start is the first active tick's time and end the time
+  of the first inactive tick after it (or the episode's end time).
+- contacts: ticks with a head-robot contact; contact_events: runs of consecutive such ticks.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+METRICS_VERSION = 1
+
+
+def barrier(centre: F64, safety_distance: F64, closing: F64, a_br: float) -> F64:
+    """Truth h (31) per element: signed sqrt(2 a_br (D - D_s)) + dD/dt."""
+    gap = centre - safety_distance
+    return np.sign(gap) * np.sqrt(2.0 * a_br * np.abs(gap)) + closing
+
+
+def quat_angle(a: F64, b: F64) -> F64:
+    """Rotation angle (rad) between unit quaternions a and b (..., 4); q and -q are the same rotation."""
+    dot = np.abs(np.sum(a * b, axis=-1))
+    return 2.0 * np.arccos(np.clip(dot, 0.0, 1.0))
+
+
+def intervals(flags: F64, t: F64, t_end: float) -> list[list[float]]:
+    """[[start, end], ...] of the runs of True in flags."""
+    f = np.asarray(flags, dtype=bool)
+    if f.size == 0:
+        return []
+    edges = np.diff(np.r_[0, f.astype(np.int8), 0])
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    times = np.round(np.r_[t, t_end], 9)  # k * dt without the float dust
+    return [[float(times[a]), float(times[b])] for a, b in zip(starts, stops)]
+
+
+def compute_metrics(
+    series: dict[str, F64],
+    *,
+    a_br: float,
+    safety_distance: F64,
+    q_mid: F64,
+    dt: float,
+) -> dict[str, Any]:
+    """Metrics of one episode (without identity keys such as scenario/variant/wall_s, which the
+    runner adds). safety_distance: (L,) D_s,i = r_link,i + r_o; q_mid: (7,)."""
+    t = np.asarray(series["t"], dtype=float)
+    n = t.size
+    if n == 0:
+        raise ValueError("empty series")
+    t_end = float(t[-1] + dt)
+
+    pos_err = np.linalg.norm(series["tip_position"] - series["ref_position"], axis=1)
+    rot_err = quat_angle(series["tip_quat"], series["ref_quat"])
+    q_mid_dist = np.linalg.norm(series["q"] - q_mid, axis=1)
+
+    centre, surface, closing = series["centre"], series["surface"], series["closing"]
+    h = barrier(centre, np.asarray(safety_distance)[None, :], closing, a_br)
+    h_min_t_series = h.min(axis=1)
+    i_h = int(np.argmin(h_min_t_series))
+    link_h = int(np.argmin(h[i_h]))
+    closing_speed = -float(closing[i_h, link_h])
+    gap = float(surface[i_h, link_h])
+    ttc = gap / closing_speed if closing_speed > 0 and gap > 0 else None
+
+    d_series = centre.min(axis=1)
+    i_d = int(np.argmin(d_series))
+    s_series = surface.min(axis=1)
+    i_s = int(np.argmin(s_series))
+
+    contact_ticks = np.asarray(series["contacts"]) > 0
+    events = len(intervals(contact_ticks, t, t_end))
+
+    out: dict[str, Any] = {
+        "metrics_version": METRICS_VERSION,
+        "duration_s": t_end,
+        "steps": n,
+        "task_error_final_m": float(pos_err[-1]),
+        "task_error_max_m": float(pos_err.max()),
+        "task_error_final_rad": float(rot_err[-1]),
+        "task_error_max_rad": float(rot_err.max()),
+        "q_mid_dist_max": float(q_mid_dist.max()),
+        "q_mid_dist_mean": float(q_mid_dist.mean()),
+        "q_mid_dist_final": float(q_mid_dist[-1]),
+        "h_min": float(h_min_t_series[i_h]),
+        "h_min_t": float(t[i_h]),
+        "h_min_link": link_h,
+        "d_at_h_min_m": float(centre[i_h, link_h]),
+        "d_min_m": float(d_series[i_d]),
+        "d_min_t": float(t[i_d]),
+        "d_surface_min_m": float(s_series[i_s]),
+        "d_surface_min_t": float(t[i_s]),
+        "ttc_s": ttc,
+        "qp_active_intervals": intervals(series["qp_active"], t, t_end),
+        "qp_active_ticks": int(np.count_nonzero(series["qp_active"])),
+        "qp_infeasible_ticks": int(np.count_nonzero(series["qp_infeasible"])),
+        "tank_min": float(np.min(series["tank"])),
+        "contacts": int(np.count_nonzero(contact_ticks)),
+        "contact_events": events,
+        "torque_saturation_ticks": int(np.count_nonzero(series["torque_saturated"])),
+        "rate_limit_ticks": int(np.count_nonzero(series["rate_limited"])),
+        "controller_h_min": float(np.min(series["ctrl_h_min"])),
+        "controller_h_min_t": float(t[int(np.argmin(series["ctrl_h_min"]))]),
+    }
+    return out
+
+
+def main_task_deviation(a: dict[str, F64], b: dict[str, F64]) -> tuple[float, float]:
+    """Max over time of the true tip position (m) and orientation (rad) difference of two episodes
+    of the same scenario (same ticks)."""
+    n = min(len(a["t"]), len(b["t"]))
+    dp = np.linalg.norm(a["tip_position"][:n] - b["tip_position"][:n], axis=1)
+    dr = quat_angle(a["tip_quat"][:n], b["tip_quat"][:n])
+    return float(dp.max()), float(dr.max())
+
+
+def json_ready(value: Any) -> Any:
+    """Replaces non-finite floats with None (JSON has no NaN/inf) and numpy scalars with Python ones."""
+    if isinstance(value, dict):
+        return {k: json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value

@@ -1,0 +1,362 @@
+"""Runs episodes: scenario -> native controller + MuJoCo plant in the loop -> MCAP recording + metrics.
+
+Per tick k (t = k dt):
+  1. head reference from the script; `plant.begin_tick` moves the mocap head and runs mj_step1
+  2. the sensor reads q, qd (exact for now: `Sensor` is the seam for noise and latency)
+  3. tau = controller.step(t, q, qd, task reference, obstacles)
+  4. ground truth from MuJoCo at the same state (distances, closing speeds, contacts, true tip pose)
+  5. recorder: /joint_states, /controller, /safety every tick, /tf and /scene every 10 ms, /truth every
+     tick, /log on QP activation, deactivation and infeasibility
+  6. plant.step(tau): mj_step2 integrates to t + dt (PlantError on any MuJoCo warning)
+
+All input is checked (scenario, URDF, q0, controller settings, variant, output folder) before any file is
+written. Metrics files are written atomically (temporary file + rename).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+from tqdm import tqdm
+
+import nscbf
+from nscbf import scenario as scn
+from nscbf.errors import EpisodeError, PlantError, ScenarioError
+from nscbf.metrics import barrier, compute_metrics, json_ready, main_task_deviation
+from nscbf.plant import BoxGeom, Plant
+from nscbf.trajectory import Trajectory, quat_from_matrix, quat_from_rpy
+
+#: `--variant all` runs no_qp first so that the others' main-task deviation can be computed against it.
+ALL_ORDER = ("no_qp", "ns_qp", "no_ns")
+VISUAL_RATE_HZ = 100
+
+TRUTH_SCHEMA = {
+    "title": "nscbf truth",
+    "description": "Ground truth from MuJoCo's state at the tick the controller saw; arrays are per link "
+    "capsule in the model's capsule order (names in the recording metadata 'truth.links').",
+    "type": "object",
+    "properties": {
+        "t": {"type": "number", "description": "simulation time (s)"},
+        "surface": {"type": "array", "items": {"type": "number"},
+                    "description": "signed head-to-capsule surface distance, mj_geomDistance (m)"},
+        "centre": {"type": "array", "items": {"type": "number"},
+                   "description": "head centre to the closest point of the link segment, D_i (m)"},
+        "closing": {"type": "array", "items": {"type": "number"},
+                    "description": "dD_i/dt from the relative velocity (m/s), negative when closing"},
+        "h": {"type": "array", "items": {"type": "number"}, "description": "barrier (31) on the true state"},
+        "h_min": {"type": "number"},
+        "contacts": {"type": "integer", "description": "head-robot contacts in MuJoCo"},
+        "tip_position": {"type": "array", "items": {"type": "number"}},
+        "tip_quat": {"type": "array", "items": {"type": "number"}, "description": "[w, x, y, z]"},
+    },
+    "required": ["t", "surface", "centre", "closing", "h", "h_min", "contacts", "tip_position", "tip_quat"],
+}
+
+
+class Sensor:
+    """What the controller sees of the joint state. Exact for now; the seam for noise and latency."""
+
+    def read(self, t: float, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return q, qd
+
+
+@dataclass
+class EpisodeResult:
+    """One episode: where it was written, its metrics, and the per-tick series they came from."""
+
+    variant: str
+    mcap_path: Path
+    metrics_path: Path
+    metrics: dict[str, Any]
+    series: dict[str, np.ndarray] = field(repr=False)
+    error: str | None = None
+
+
+@dataclass(frozen=True)
+class Prepared:
+    """Everything checked before any file is written."""
+
+    scenario: scn.Scenario
+    variants: tuple[str, ...]
+    out_dir: Path
+
+
+def prepare(scenario_path: str | Path, variant: str, out_dir: str | Path) -> Prepared:
+    """Validates the scenario (file, URDF, q0, controller settings for each variant) and the output
+    folder; raises ScenarioError on bad input. Writes nothing."""
+    if variant != "all" and variant not in scn.VARIANTS:
+        raise ScenarioError(f"--variant: unknown variant {variant!r} (choose from {', '.join(scn.VARIANTS)}, all)")
+    sc = scn.load(scenario_path)
+    model = scn.load_model(sc)
+    variants = ALL_ORDER if variant == "all" else (variant,)
+    for v in variants:
+        scn.make_controller(sc, model, v)  # the native side validates the [controller] table
+    try:
+        make_plant(sc, model)
+    except PlantError as e:
+        raise ScenarioError(f"{sc.path}: {e}") from None
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ScenarioError(f"--out: {out} exists and is not a folder")
+    return Prepared(sc, variants, out)
+
+
+def run(scenario_path: str | Path, variant: str = "ns_qp", out_dir: str | Path = "recordings",
+        progress: bool = True) -> list[EpisodeResult]:
+    """Runs one variant or all three; file names as documented in the CLI help."""
+    prep = prepare(scenario_path, variant, out_dir)
+    prep.out_dir.mkdir(parents=True, exist_ok=True)
+    results: list[EpisodeResult] = []
+    baseline: EpisodeResult | None = None
+    for v in prep.variants:
+        stem = prep.scenario.name if variant != "all" else f"{prep.scenario.name}-{v}"
+        res = run_episode(prep.scenario, v, prep.out_dir, progress=progress, stem=stem)
+        if v == "no_qp":
+            baseline = res
+        elif variant == "all" and baseline is not None and baseline.error is None and res.error is None:
+            dev_m, dev_rad = main_task_deviation(res.series, baseline.series)
+            res.metrics["main_task_deviation_m"] = dev_m
+            res.metrics["main_task_deviation_rad"] = dev_rad
+            write_json_atomic(res.metrics_path, res.metrics)
+        if variant == "all" and v == "no_qp" and res.error is None:
+            res.metrics["main_task_deviation_m"] = 0.0
+            res.metrics["main_task_deviation_rad"] = 0.0
+            write_json_atomic(res.metrics_path, res.metrics)
+        results.append(res)
+    return results
+
+
+def task_trajectory(sc: scn.Scenario, model: Any) -> Trajectory:
+    """The task: FK(q0) at t = 0, then the scenario's waypoints (a waypoint without rpy keeps the
+    previous orientation)."""
+    pose0 = np.asarray(model.pose(np.asarray(sc.robot.q0, dtype=float)))
+    times, positions, quats = [0.0], [pose0[:3, 3]], [quat_from_matrix(pose0[:3, :3])]
+    for w in sc.task:
+        times.append(w.t)
+        positions.append(np.asarray(w.position))
+        quats.append(quat_from_rpy(w.rpy) if w.rpy is not None else quats[-1])
+    return Trajectory(np.array(times), np.array(positions), np.array(quats))
+
+
+def head_trajectory(sc: scn.Scenario) -> Trajectory:
+    w = sc.head.waypoints
+    return Trajectory(np.array([x.t for x in w]), np.array([x.position for x in w]))
+
+
+def make_plant(sc: scn.Scenario, model: Any) -> Plant:
+    """The MuJoCo plant of a scenario; truth is reported in the order of the model's capsules."""
+    links = [c["link"] for c in model.capsules()]
+    boxes = [BoxGeom(b.name, b.position, b.size, b.rgba, b.attach) for b in sc.boxes]
+    return Plant(sc.robot.urdf, sc.head.contact_radius, tip=sc.robot.tip, link_order=links, boxes=boxes,
+                 timestep=sc.dt)
+
+
+def metadata(sc: scn.Scenario, variant: str, links: list[str]) -> dict[str, dict[str, str]]:
+    return {
+        "scenario": {"file": str(sc.path), "name": sc.name, "seed": str(sc.seed), "toml": sc.text,
+                     "duration_s": repr(sc.duration), "control_rate_hz": str(sc.control_rate_hz)},
+        "run": {"variant": variant, "nscbf": nscbf.__version__, "mujoco": mujoco.__version__,
+                "numpy": np.__version__, "python": platform.python_version()},
+        "truth": {"links": json.dumps(links)},
+    }
+
+
+def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path, progress: bool = True,
+                stem: str | None = None, sensor: Sensor | None = None) -> EpisodeResult:
+    """One closed-loop episode. Writes OUT/<stem>.mcap and OUT/<stem>.metrics.json. A failure during the
+    episode is logged in the recording, stored in the result's `error` and in the metrics file
+    (`error` key); it does not raise."""
+    out_dir = Path(out_dir)
+    stem = stem or sc.name
+    model = scn.load_model(sc)
+    controller = scn.make_controller(sc, model, variant)
+    plant = make_plant(sc, model)
+    sensor = sensor or Sensor()
+    links = plant.link_names
+    a_br = float(controller_settings(controller, sc)["safety"]["a_br"])
+    r_links = np.array([c["radius"] for c in model.capsules()])
+    safety_distance = r_links + sc.head.radius
+
+    n = sc.steps
+    t_grid = np.arange(n) * sc.dt
+    ref = task_trajectory(sc, model).sample(t_grid)
+    head = head_trajectory(sc).sample(t_grid)
+    series = _allocate(n, len(links))
+    series["t"][:] = t_grid
+    series["ref_position"][:] = ref.position
+    series["ref_quat"][:] = ref.quat
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    mcap_path = out_dir / f"{stem}.mcap"
+    metrics_path = out_dir / f"{stem}.metrics.json"
+    recorder = nscbf.Recorder(str(mcap_path), model, metadata(sc, variant, links))
+    recorder.register_json_channel("/truth", "nscbf.Truth", json.dumps(TRUTH_SCHEMA))
+
+    q0 = np.asarray(sc.robot.q0, dtype=float)
+    plant.reset(q0, head.position[0], head.linear_velocity[0])
+    controller.reset(q0)
+    obstacles = np.zeros((1, 7))
+    obstacles[0, 6] = sc.head.radius
+    visual_every = max(1, round(sc.control_rate_hz / VISUAL_RATE_HZ))
+    recorder.log(0.0, "info", f"episode start: scenario {sc.name} ({sc.path}), variant {variant}, "
+                 f"{n} ticks at {sc.control_rate_hz} Hz, seed {sc.seed}")
+
+    error: str | None = None
+    interrupted = False
+    done = 0
+    prev_active = prev_infeasible = False
+    wall0 = time.perf_counter()
+    bar = tqdm(total=n, unit="tick", desc=f"{sc.name}/{variant}", disable=not progress or n < 2000,
+               mininterval=0.5, leave=False)
+    try:
+        for k in range(n):
+            t = float(t_grid[k])
+            plant.begin_tick(head.position[k], head.linear_velocity[k])
+            plant.set_reference(ref.position[k], ref.quat[k])
+            q, qd = sensor.read(t, plant.q, plant.qd)
+            obstacles[0, :3] = head.position[k]
+            obstacles[0, 3:6] = head.linear_velocity[k]
+            try:
+                tau = controller.step(t, q, qd, ref.position[k], ref.quat[k], ref.linear_velocity[k],
+                                      ref.angular_velocity[k], obstacles)
+            except (ValueError, RuntimeError) as e:
+                raise EpisodeError(f"t = {t:.3f} s: controller failed: {e}") from None
+            tel = controller.telemetry()
+            truth = plant.truth()
+            tip_p, tip_q = plant.tip_pose()
+            h = _store(series, k, plant, truth, tip_p, tip_q, tel, a_br, safety_distance)
+
+            recorder.record_tick(t, controller, q, qd, obstacles, ref.position[k], ref.quat[k],
+                                 k % visual_every == 0)
+            recorder.log_json("/truth", t, json.dumps({
+                "t": t, "surface": truth["surface"].tolist(), "centre": truth["centre"].tolist(),
+                "closing": truth["closing"].tolist(), "h": h.tolist(), "h_min": float(h.min()),
+                "contacts": int(truth["contacts"]), "tip_position": tip_p.tolist(), "tip_quat": tip_q.tolist(),
+            }))
+            active, infeasible = bool(tel["qp_active"]), bool(tel["infeasible"])
+            if active != prev_active:
+                recorder.log(t, "info", "QP constraint active" if active else "QP constraint inactive")
+            if infeasible != prev_infeasible:
+                recorder.log(t, "warning", "QP infeasible: fallback applied" if infeasible else "QP feasible again")
+            prev_active, prev_infeasible = active, infeasible
+
+            plant.step(tau)
+            done = k + 1
+            if k % 100 == 99:
+                bar.update(100)
+    except (PlantError, EpisodeError) as e:
+        error = str(e)
+    except KeyboardInterrupt:
+        interrupted = True
+        error = "interrupted"
+    finally:
+        bar.close()
+    wall = time.perf_counter() - wall0
+
+    t_end = done * sc.dt
+    if error is not None:
+        recorder.log(t_end, "error", f"episode failed: {error}")
+    recorder.log(t_end, "info", f"episode end after {done} ticks ({wall:.2f} s wall)"
+                 + ("" if error is None else " with an error"))
+    recorder.close()
+
+    series = {k: v[:done] for k, v in series.items()}
+    metrics: dict[str, Any] = {"scenario": sc.name, "variant": variant, "seed": sc.seed,
+                               "scenario_file": str(sc.path)}
+    if done > 0:
+        metrics.update(compute_metrics(series, a_br=a_br, safety_distance=safety_distance,
+                                       q_mid=np.asarray(model.q_mid), dt=sc.dt))
+    else:
+        metrics.update({"duration_s": 0.0, "steps": 0})
+    metrics["wall_s"] = wall
+    metrics["steps_per_wall_s"] = done / wall if wall > 0 else None
+    metrics["links"] = links
+    if error is not None:
+        metrics["error"] = error
+    write_json_atomic(metrics_path, metrics)
+    if interrupted:
+        raise KeyboardInterrupt
+    return EpisodeResult(variant, mcap_path, metrics_path, metrics, series, error)
+
+
+def write_json_atomic(path: Path, value: Any) -> None:
+    """Writes JSON to a temporary file beside `path`, then renames it over `path`."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump(json_ready(value), f, indent=2, allow_nan=False)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+# ---- per-tick storage ------------------------------------------------------------------------
+
+def _allocate(n: int, links: int) -> dict[str, np.ndarray]:
+    return {
+        "t": np.zeros(n), "q": np.zeros((n, 7)), "qd": np.zeros((n, 7)), "tau": np.zeros((n, 7)),
+        "tip_position": np.zeros((n, 3)), "tip_quat": np.zeros((n, 4)),
+        "ref_position": np.zeros((n, 3)), "ref_quat": np.zeros((n, 4)),
+        "head_position": np.zeros((n, 3)),
+        "surface": np.zeros((n, links)), "centre": np.zeros((n, links)), "closing": np.zeros((n, links)),
+        "h": np.zeros((n, links)), "contacts": np.zeros(n, dtype=int),
+        "ctrl_h_min": np.zeros(n), "qp_active": np.zeros(n, dtype=bool),
+        "qp_infeasible": np.zeros(n, dtype=bool), "tank": np.zeros(n),
+        "torque_saturated": np.zeros(n, dtype=bool), "rate_limited": np.zeros(n, dtype=bool),
+        "k_n": np.zeros(n), "d_n": np.zeros(n), "dk_n": np.zeros(n), "dd_n": np.zeros(n),
+        "q_d": np.zeros((n, 7)),
+    }
+
+
+def _store(s: dict[str, np.ndarray], k: int, plant: Plant, truth: dict[str, Any], tip_p: np.ndarray,
+           tip_q: np.ndarray, tel: dict[str, Any], a_br: float, safety_distance: np.ndarray) -> np.ndarray:
+    s["q"][k] = plant.q
+    s["qd"][k] = plant.qd
+    s["tau"][k] = tel["tau"]
+    s["tip_position"][k] = tip_p
+    s["tip_quat"][k] = tip_q
+    s["head_position"][k] = plant.head_position()
+    s["surface"][k] = truth["surface"]
+    s["centre"][k] = truth["centre"]
+    s["closing"][k] = truth["closing"]
+    h = barrier(truth["centre"], safety_distance, truth["closing"], a_br)
+    s["h"][k] = h
+    s["contacts"][k] = truth["contacts"]
+    s["ctrl_h_min"][k] = tel["h_min"]
+    s["qp_active"][k] = tel["qp_active"]
+    s["qp_infeasible"][k] = tel["infeasible"]
+    s["tank"][k] = tel["tank"]
+    s["torque_saturated"][k] = tel["torque_saturated"]
+    s["rate_limited"][k] = tel["rate_limited"]
+    for key in ("k_n", "d_n", "dk_n", "dd_n", "q_d"):
+        s[key][k] = tel[key]
+    return h
+
+
+#: Interim: the Rust defaults (crates/nscbf-control/src/safety/settings.rs) of the settings the harness
+#: reads, used only while the binding has no Controller.settings(); remove then.
+_INTERIM_DEFAULTS = {"safety": {"a_br": 1.0, "tank": {"delta": 0.01}}}
+
+
+def controller_settings(controller: Any, scenario: scn.Scenario | None = None) -> dict[str, Any]:
+    """The controller's effective settings (every default filled in)."""
+    settings = getattr(controller, "settings", None)
+    if settings is not None:
+        return dict(settings() if callable(settings) else settings)
+    merged = json.loads(json.dumps(_INTERIM_DEFAULTS))
+    given = scenario.controller_settings(controller.variant) if scenario is not None else {}
+    safety = given.get("safety", {})
+    merged["safety"]["a_br"] = safety.get("a_br", merged["safety"]["a_br"])
+    merged["safety"]["tank"]["delta"] = safety.get("tank", {}).get("delta", merged["safety"]["tank"]["delta"])
+    return merged

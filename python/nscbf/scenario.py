@@ -1,0 +1,333 @@
+"""Scenario files (TOML) loaded into frozen dataclasses; every problem is a ScenarioError that names the
+file and the dotted key. The schema is documented in docs/scenarios.md; scenarios/join_boxes.toml
+comments every key.
+
+`load(path)` checks the file itself (keys, types, values, times). `check_against_model(...)` (called by
+the runner before any output is written) checks what needs the robot: the URDF loads, the tip exists,
+q0 is within the joint limits, and the [controller] table is accepted by the native controller.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any, Mapping
+
+from nscbf.errors import ScenarioError
+
+VARIANTS = ("ns_qp", "no_qp", "no_ns")
+RESERVED_GEOM_NAMES = ("table", "head", "ee_reference")  # geoms the plant adds itself
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """A timed waypoint; `rpy` is None when the waypoint keeps the previous orientation (or has none)."""
+
+    t: float
+    position: tuple[float, float, float]
+    rpy: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class Robot:
+    urdf: Path  # resolved against the scenario file's folder
+    tip: str
+    q0: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class Head:
+    radius: float  # r_o (m): the protective radius the controller and the truth barrier use
+    contact_radius: float  # radius of MuJoCo's head sphere (m), <= radius: what can physically touch
+    waypoints: tuple[Waypoint, ...]
+
+
+@dataclass(frozen=True)
+class Box:
+    """A visual (non-colliding) box of the assembly: centre position and full size in m, in the frame of
+    `attach` ("world", or a robot frame such as panda_hand_tcp for a part the robot holds)."""
+
+    name: str
+    position: tuple[float, float, float]
+    size: tuple[float, float, float]
+    rgba: tuple[float, float, float, float]
+    attach: str = "world"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    path: Path
+    text: str  # the file's full text (recorded as metadata)
+    name: str
+    description: str
+    duration: float  # s
+    seed: int
+    control_rate_hz: int
+    robot: Robot
+    task: tuple[Waypoint, ...]  # the task starts at FK(q0) at t = 0; these follow
+    head: Head
+    boxes: tuple[Box, ...]
+    controller: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    expect: Mapping[str, str] = field(default_factory=lambda: MappingProxyType({}))
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.control_rate_hz
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration * self.control_rate_hz))
+
+    def controller_settings(self, variant: str) -> dict[str, Any]:
+        """A fresh, mutable copy of the [controller] table with the variant set."""
+        settings = copy.deepcopy(_thaw(self.controller))
+        settings["variant"] = variant
+        return settings
+
+
+class _Ctx:
+    """Carries the file name into every error."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def error(self, key: str, msg: str) -> ScenarioError:
+        return ScenarioError(f"{self.path}: {key}: {msg}" if key else f"{self.path}: {msg}")
+
+    def table(self, value: Any, key: str, required: set[str], optional: set[str]) -> dict[str, Any]:
+        if not isinstance(value, dict):
+            raise self.error(key, f"must be a table, got {_type(value)}")
+        for k in value:
+            if k not in required | optional:
+                allowed = ", ".join(sorted(required | optional))
+                raise self.error(_join(key, k), f"unknown key (allowed here: {allowed})")
+        for k in sorted(required):
+            if k not in value:
+                raise self.error(_join(key, k), "missing")
+        return value
+
+    def any_table(self, value: Any, key: str) -> dict[str, Any]:
+        if not isinstance(value, dict):
+            raise self.error(key, f"must be a table, got {_type(value)}")
+        return value
+
+    def number(self, value: Any, key: str, *, gt: float | None = None, ge: float | None = None,
+               le: float | None = None) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise self.error(key, f"must be a number, got {_type(value)}")
+        x = float(value)
+        if not math.isfinite(x):
+            raise self.error(key, f"must be finite, got {x}")
+        if gt is not None and not x > gt:
+            raise self.error(key, f"must be > {gt}, got {x}")
+        if ge is not None and not x >= ge:
+            raise self.error(key, f"must be >= {ge}, got {x}")
+        if le is not None and not x <= le:
+            raise self.error(key, f"must be <= {le}, got {x}")
+        return x
+
+    def integer(self, value: Any, key: str, *, ge: int | None = None, le: int | None = None) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.error(key, f"must be an integer, got {_type(value)}")
+        if ge is not None and value < ge or le is not None and value > le:
+            raise self.error(key, f"must be in [{ge}, {le}], got {value}")
+        return value
+
+    def string(self, value: Any, key: str) -> str:
+        if not isinstance(value, str):
+            raise self.error(key, f"must be a string, got {_type(value)}")
+        return value
+
+    def vector(self, value: Any, key: str, n: int, **bounds: float) -> tuple[float, ...]:
+        if not isinstance(value, list) or len(value) != n:
+            raise self.error(key, f"must be an array of {n} numbers, got {_describe(value)}")
+        return tuple(self.number(x, f"{key}[{i}]", **bounds) for i, x in enumerate(value))
+
+    def waypoints(self, value: Any, key: str, *, with_rpy: bool, t_min: float, t_max: float,
+                  t_min_inclusive: bool, allow_empty: bool = False) -> tuple[Waypoint, ...]:
+        if not isinstance(value, list) or (not value and not allow_empty):
+            kind = "an array" if allow_empty else "a non-empty array"
+            raise self.error(key, f"must be {kind} of tables, got {_describe(value)}")
+        out: list[Waypoint] = []
+        for i, w in enumerate(value):
+            wk = f"{key}[{i}]"
+            self.table(w, wk, {"t", "position"}, {"rpy"} if with_rpy else set())
+            t = self.number(w["t"], f"{wk}.t", le=t_max)
+            if out and t <= out[-1].t:
+                raise self.error(f"{wk}.t", f"must be greater than the previous waypoint's {out[-1].t}")
+            if not out and (t < t_min or (t == t_min and not t_min_inclusive)):
+                op = ">=" if t_min_inclusive else ">"
+                raise self.error(f"{wk}.t", f"must be {op} {t_min}, got {t}")
+            pos = self.vector(w["position"], f"{wk}.position", 3)
+            rpy = self.vector(w["rpy"], f"{wk}.rpy", 3) if "rpy" in w else None
+            out.append(Waypoint(t, pos, rpy))  # type: ignore[arg-type]
+        return tuple(out)
+
+
+def load(path: str | Path) -> Scenario:
+    """Read and validate a scenario file (no robot model needed)."""
+    path = Path(path)
+    ctx = _Ctx(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ctx.error("", f"cannot read: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise ctx.error("", f"not UTF-8 text: {e}") from None
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ctx.error("", f"not valid TOML: {e}") from None
+
+    ctx.table(doc, "", {"scenario", "robot", "task", "head", "controller"}, {"scene", "expect"})
+
+    sc = ctx.table(doc["scenario"], "scenario", {"name", "duration", "seed"},
+                   {"description", "control_rate_hz"})
+    name = ctx.string(sc["name"], "scenario.name")
+    if not name or not all(c.isalnum() or c in "_-" for c in name):
+        raise ctx.error("scenario.name", f"must be non-empty letters, digits, '_' or '-' (it names the output files), got {name!r}")
+    description = ctx.string(sc.get("description", ""), "scenario.description")
+    duration = ctx.number(sc["duration"], "scenario.duration", gt=0.0, le=3600.0)
+    seed = ctx.integer(sc["seed"], "scenario.seed", ge=0, le=2**63 - 1)
+    rate = ctx.integer(sc.get("control_rate_hz", 1000), "scenario.control_rate_hz", ge=100, le=10000)
+    if abs(duration * rate - round(duration * rate)) > 1e-6:
+        raise ctx.error("scenario.duration", f"must be a whole number of control periods (1/{rate} s), got {duration}")
+
+    rb = ctx.table(doc["robot"], "robot", {"urdf", "q0"}, {"tip"})
+    urdf = (path.parent / ctx.string(rb["urdf"], "robot.urdf")).resolve()
+    if not urdf.is_file():
+        raise ctx.error("robot.urdf", f"no such file: {urdf}")
+    tip = ctx.string(rb.get("tip", "panda_link8"), "robot.tip")
+    q0 = ctx.vector(rb["q0"], "robot.q0", 7)
+
+    tk = ctx.table(doc["task"], "task", {"waypoints"}, set())
+    # an empty list holds the start pose FK(q0)
+    task = ctx.waypoints(tk["waypoints"], "task.waypoints", with_rpy=True, t_min=0.0, t_max=duration,
+                         t_min_inclusive=False, allow_empty=True)
+
+    hd = ctx.table(doc["head"], "head", {"radius", "waypoints"}, {"contact_radius"})
+    r_o = ctx.number(hd["radius"], "head.radius", gt=0.0, le=1.0)
+    head = Head(
+        radius=r_o,
+        contact_radius=ctx.number(hd.get("contact_radius", r_o), "head.contact_radius", gt=0.0, le=r_o),
+        waypoints=ctx.waypoints(hd["waypoints"], "head.waypoints", with_rpy=False, t_min=0.0,
+                                t_max=duration, t_min_inclusive=True),
+    )
+
+    boxes: list[Box] = []
+    if "scene" in doc:
+        sn = ctx.table(doc["scene"], "scene", set(), {"boxes"})
+        raw = sn.get("boxes", [])
+        if not isinstance(raw, list):
+            raise ctx.error("scene.boxes", f"must be an array of tables, got {_describe(raw)}")
+        for i, b in enumerate(raw):
+            bk = f"scene.boxes[{i}]"
+            ctx.table(b, bk, {"name", "position", "size"}, {"rgba", "attach"})
+            boxes.append(Box(
+                name=ctx.string(b["name"], f"{bk}.name"),
+                position=ctx.vector(b["position"], f"{bk}.position", 3),  # type: ignore[arg-type]
+                size=ctx.vector(b["size"], f"{bk}.size", 3, gt=0.0),  # type: ignore[arg-type]
+                rgba=ctx.vector(b.get("rgba", [0.8, 0.2, 0.2, 1.0]), f"{bk}.rgba", 4, ge=0.0, le=1.0),  # type: ignore[arg-type]
+                attach=ctx.string(b.get("attach", "world"), f"{bk}.attach"),
+            ))
+        names = [b.name for b in boxes]
+        for i, n in enumerate(names):
+            if n in names[:i] or n in RESERVED_GEOM_NAMES:
+                raise ctx.error(f"scene.boxes[{i}].name", f"{n!r} is taken (names must be unique and not one of "
+                                f"{', '.join(RESERVED_GEOM_NAMES)})")
+
+    controller = ctx.any_table(doc["controller"], "controller")
+    if "variant" in controller:
+        raise ctx.error("controller.variant", "is chosen on the command line (--variant), not in the file")
+    _check_finite(ctx, controller, "controller")
+
+    expect: dict[str, str] = {}
+    if "expect" in doc:
+        ex = ctx.any_table(doc["expect"], "expect")
+        expect = {k: ctx.string(v, f"expect.{k}") for k, v in ex.items()}
+
+    return Scenario(
+        path=path, text=text, name=name, description=description, duration=duration, seed=seed,
+        control_rate_hz=rate, robot=Robot(urdf=urdf, tip=tip, q0=q0), task=task, head=head,
+        boxes=tuple(boxes), controller=_freeze(controller), expect=MappingProxyType(expect),
+    )
+
+
+def check_against_model(scenario: Scenario, model: Any, joint_names: list[str] | None = None) -> None:
+    """q0 within the model's joint limits (the joint is named when not)."""
+    names = joint_names if joint_names is not None else list(model.joint_names)
+    ctx = _Ctx(scenario.path)
+    for i, (q, lo, hi) in enumerate(zip(scenario.robot.q0, model.q_min, model.q_max)):
+        if not lo <= q <= hi:
+            raise ctx.error(f"robot.q0[{i}]", f"{q} is outside the limits of {names[i]} [{lo}, {hi}]")
+
+
+def load_model(scenario: Scenario) -> Any:
+    """The native RobotModel of the scenario; a bad URDF or tip is a ScenarioError naming robot.urdf/tip."""
+    import nscbf
+
+    ctx = _Ctx(scenario.path)
+    try:
+        model = nscbf.RobotModel.from_urdf(str(scenario.robot.urdf), tip=scenario.robot.tip)
+    except ValueError as e:  # ModelError is a ValueError
+        key = "robot.tip" if scenario.robot.tip in str(e) and "tip" in str(e).lower() else "robot.urdf"
+        raise ctx.error(key, str(e)) from None
+    check_against_model(scenario, model)
+    return model
+
+
+def make_controller(scenario: Scenario, model: Any, variant: str) -> Any:
+    """The native Controller for one variant; settings errors become ScenarioErrors naming the file."""
+    import nscbf
+
+    if variant not in VARIANTS:
+        raise ScenarioError(f"unknown variant {variant!r} (choose from {', '.join(VARIANTS)})")
+    try:
+        return nscbf.Controller(model, scenario.controller_settings(variant), scenario.dt)
+    except ValueError as e:  # the binding's message starts with "controller.<key>: "
+        raise ScenarioError(f"{scenario.path}: {e}") from None
+
+
+def _join(key: str, k: str) -> str:
+    return f"{key}.{k}" if key else k
+
+
+def _type(v: Any) -> str:
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "an array",
+            dict: "a table"}.get(type(v), type(v).__name__)
+
+
+def _describe(v: Any) -> str:
+    return f"an array of {len(v)}" if isinstance(v, list) else _type(v)
+
+
+def _check_finite(ctx: _Ctx, v: Any, key: str) -> None:
+    """TOML allows nan and inf; no setting may be either (the native side checks ranges)."""
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ctx.error(key, f"must be finite, got {v}")
+    if isinstance(v, dict):
+        for k, x in v.items():
+            _check_finite(ctx, x, f"{key}.{k}")
+    if isinstance(v, list):
+        for i, x in enumerate(v):
+            _check_finite(ctx, x, f"{key}[{i}]")
+
+
+def _freeze(v: Any) -> Any:
+    if isinstance(v, dict):
+        return MappingProxyType({k: _freeze(x) for k, x in v.items()})
+    if isinstance(v, list):
+        return tuple(_freeze(x) for x in v)
+    return v
+
+
+def _thaw(v: Any) -> Any:
+    if isinstance(v, Mapping):
+        return {k: _thaw(x) for k, x in v.items()}
+    if isinstance(v, tuple):
+        return [_thaw(x) for x in v]
+    return v

@@ -1,0 +1,140 @@
+"""Closed loop in MuJoCo, measured on MuJoCo's true state.
+
+Issue 2: the end effector converges to a fixed reference pose; with the null-space term on, |q - q_mid|
+decreases while the end effector stays put. Issue 3 (scenarios/join_boxes.toml, all variants): ns_qp keeps
+the true h_min >= 0 with no head-robot contact, no_qp violates the barrier, the end-effector paths of the
+variants agree, and the tank stays above delta at every tick."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nscbf import runner
+from nscbf import scenario as scn
+from nscbf.metrics import quat_angle
+
+from conftest import REPO, URDF
+
+Q_OFF_MID = [0.6, -0.5, -0.7, -2.0, 0.5, 2.4, 0.3]  # |q - q_mid| ~ 1.3 rad, reachable, inside the limits
+
+
+def scenario_file(tmp_path: Path, *, q0, duration: float, task: str, head=(1.5, 1.5, 1.5), name="cl") -> Path:
+    path = tmp_path / f"{name}.toml"
+    path.write_text(f"""
+[scenario]
+name = "{name}"
+duration = {duration}
+seed = 0
+[robot]
+urdf = "{URDF}"
+tip = "panda_hand_tcp"
+q0 = {[float(x) for x in q0]}
+[task]
+waypoints = [{task}]
+[head]
+radius = 0.1
+waypoints = [{{ t = 0.0, position = {list(head)} }}]
+[controller]
+""")
+    return path
+
+
+def episode(path: Path, variant: str, out: Path) -> runner.EpisodeResult:
+    sc = scn.load(path)
+    res = runner.run_episode(sc, variant, out, progress=False)
+    assert res.error is None, res.error
+    return res
+
+
+def test_end_effector_converges_to_a_fixed_pose(tmp_path: Path) -> None:
+    q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
+    tcp = scn.load(scenario_file(tmp_path, q0=q0, duration=0.1, task=""))
+    pose0 = np.asarray(scn.load_model(tcp).pose(q0))
+    goal = pose0[:3, 3] + [0.06, -0.04, 0.05]
+    # rpy of the start orientation plus a small roll: R0 = Rz Ry Rx from the matrix
+    r = pose0[:3, :3]
+    rpy = [float(np.arctan2(r[2, 1], r[2, 2]) + 0.1), float(-np.arcsin(r[2, 0])), float(np.arctan2(r[1, 0], r[0, 0]))]
+    path = scenario_file(tmp_path, q0=q0, duration=3.5,
+                         task=f"{{ t = 0.6, position = {goal.tolist()}, rpy = {rpy} }}")
+    res = episode(path, "ns_qp", tmp_path)
+    s = res.series
+    err_p = np.linalg.norm(s["tip_position"] - goal, axis=1)
+    err_r = quat_angle(s["tip_quat"], s["ref_quat"][-1])
+    early, late = err_p[1000:1500].max(), err_p[3000:].max()
+    print(f"\nconvergence: |p - p_goal| max over 1.0-1.5 s {early*1e3:.3f} mm, over 3.0-3.5 s {late*1e3:.3f} mm, "
+          f"final {err_p[-1]*1e3:.4f} mm; orientation final {err_r[-1]:.2e} rad")
+    assert err_p[0] > 0.08  # the goal is really away from the start
+    assert late < early / 4  # the error decays after the reference stops ...
+    assert err_p[-1] < 5e-4 and err_r[-1] < 2e-3  # ... to below half a millimetre
+    assert res.metrics["task_error_final_m"] == pytest.approx(err_p[-1], abs=1e-12)
+    assert res.metrics["contacts"] == 0
+
+
+def test_null_space_motion_lowers_q_mid_distance_while_tip_stays(tmp_path: Path) -> None:
+    path = scenario_file(tmp_path, q0=Q_OFF_MID, duration=3.0, task="")
+    out = {v: episode(path, v, tmp_path / v) for v in ("ns_qp", "no_ns")}
+    ns = out["ns_qp"].series
+    nn = out["no_ns"].series
+    q_mid = np.array([0.0, 0.0, 0.0, -1.5708, 0.0, 1.8675, 0.0])  # ../shared/reference/panda.md
+    dist_ns = np.linalg.norm(ns["q"] - q_mid, axis=1)
+    dist_nn = np.linalg.norm(nn["q"] - q_mid, axis=1)
+    moved_ns = np.linalg.norm(ns["tip_position"] - ns["tip_position"][0], axis=1).max()
+    turned_ns = quat_angle(ns["tip_quat"], ns["tip_quat"][0]).max()
+    moved_nn = np.linalg.norm(nn["tip_position"] - nn["tip_position"][0], axis=1).max()
+    to_qd = np.linalg.norm(ns["q"] - ns["q_d"], axis=1)
+    print(f"\nnull space: |q - q_mid| {dist_ns[0]:.3f} -> {dist_ns[-1]:.3f} rad (no_ns: -> {dist_nn[-1]:.3f}); "
+          f"|q - q_D| {to_qd[0]:.3f} -> {to_qd[-1]:.4f} rad; "
+          f"tip moved at most {moved_ns*1e3:.3f} mm / {turned_ns:.2e} rad (no_ns {moved_nn*1e3:.3f} mm)")
+    assert dist_ns[-1] < dist_ns[0] - 0.2  # the configuration really moved toward q_mid ...
+    assert to_qd[-1] < 0.05 * to_qd[0]  # ... to the optimum q_D of (16) that keeps the pose
+    assert np.all(np.diff(dist_ns[::100]) < 1e-3)  # monotonically (at 10 Hz), no overshoot worth the name
+    assert abs(dist_nn[-1] - dist_nn[0]) < 0.05  # without null-space torque it does not
+    assert moved_ns < 2e-3 and turned_ns < 5e-3
+
+
+# ---- issue 3: join_boxes ------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def join_boxes(tmp_path_factory) -> dict[str, runner.EpisodeResult]:
+    out = tmp_path_factory.mktemp("join_boxes")
+    results = runner.run(REPO / "scenarios" / "join_boxes.toml", "all", out, progress=False)
+    return {r.variant: r for r in results}
+
+
+def test_join_boxes_ns_qp_is_safe(join_boxes) -> None:
+    m = join_boxes["ns_qp"].metrics
+    print(f"\nns_qp: h_min {m['h_min']:.4f} at {m['h_min_t']:.3f} s, D_min {m['d_min_m']:.4f} m, "
+          f"TTC {m['ttc_s']}, active {m['qp_active_intervals']}, infeasible {m['qp_infeasible_ticks']}")
+    assert join_boxes["ns_qp"].error is None
+    assert m["h_min"] >= 0
+    assert m["contacts"] == 0
+    assert m["qp_active_ticks"] > 0  # the QP had to act: the scenario is not trivially safe
+
+
+def test_join_boxes_no_qp_violates(join_boxes) -> None:
+    m = join_boxes["no_qp"].metrics
+    print(f"\nno_qp: h_min {m['h_min']:.4f} at {m['h_min_t']:.3f} s, surface min {m['d_surface_min_m']:.4f} m")
+    sc = scn.load(REPO / "scenarios" / "join_boxes.toml")
+    d_s = np.array([c["radius"] for c in scn.load_model(sc).capsules()]) + sc.head.radius
+    inside = join_boxes["no_qp"].series["centre"] < d_s[None, :]
+    assert m["h_min"] < 0 or inside.any()
+
+
+def test_join_boxes_main_task_is_not_perturbed(join_boxes) -> None:
+    for v in ("ns_qp", "no_ns"):
+        m = join_boxes[v].metrics
+        print(f"\n{v} vs no_qp: {m['main_task_deviation_m']*1e3:.3f} mm, {m['main_task_deviation_rad']:.2e} rad")
+    # issue 3's target; measured 0.95 mm and 2.1e-3 rad (the nominal controller's own task/null-space
+    # coupling during the swing is of the same size: no_ns differs from no_qp by 1.0 mm)
+    assert join_boxes["ns_qp"].metrics["main_task_deviation_m"] <= 1e-3
+    assert join_boxes["ns_qp"].metrics["main_task_deviation_rad"] <= 0.01
+
+
+def test_join_boxes_tank_stays_above_delta(join_boxes) -> None:
+    res = join_boxes["ns_qp"]
+    sc = scn.load(REPO / "scenarios" / "join_boxes.toml")
+    controller = scn.make_controller(sc, scn.load_model(sc), "ns_qp")
+    delta = runner.controller_settings(controller, sc)["safety"]["tank"]["delta"]
+    assert np.all(res.series["tank"] >= delta)
+    assert res.metrics["tank_min"] >= delta

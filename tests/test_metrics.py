@@ -1,0 +1,83 @@
+"""compute_metrics on synthetic series whose answers are known in closed form."""
+
+import numpy as np
+import pytest
+
+from nscbf.metrics import barrier, compute_metrics, intervals, main_task_deviation
+from nscbf.trajectory import quat_from_rpy
+
+DT = 0.001
+
+
+def series(n: int = 1000) -> dict[str, np.ndarray]:
+    t = np.arange(n) * DT
+    # link 1 approaches the head at 0.2 m/s until t = 0.5 s, then recedes; link 0 stays far
+    centre = np.stack([np.full(n, 1.0), 0.5 - 0.2 * np.minimum(t, 0.5) + 0.2 * np.maximum(t - 0.5, 0)], axis=1)
+    closing = np.stack([np.zeros(n), np.where(t < 0.5, -0.2, 0.2)], axis=1)
+    surface = centre - 0.25  # r_link + r_contact = 0.25
+    flags = np.zeros(n, dtype=bool)
+    flags[100:200] = flags[700:] = True
+    contacts = np.zeros(n, dtype=int)
+    contacts[300:310] = 1
+    contacts[400:402] = 2
+    q = np.tile(np.linspace(0.0, 1.0, 7), (n, 1)) * (1 - t[:, None])
+    tip = np.c_[t, np.zeros(n), np.zeros(n)]
+    quat = np.tile(quat_from_rpy([0.0, 0.0, 0.0]), (n, 1))
+    return {
+        "t": t, "q": q, "tip_position": tip, "tip_quat": quat, "ref_position": tip + [0, 0, 0.001],
+        "ref_quat": quat, "surface": surface, "centre": centre, "closing": closing, "contacts": contacts,
+        "ctrl_h_min": np.linspace(1.0, 0.5, n), "qp_active": flags, "qp_infeasible": flags & (t > 0.9),
+        "torque_saturated": np.arange(n) % 100 == 0, "rate_limited": np.zeros(n, dtype=bool),
+        "tank": 1.0 - 0.5 * t,
+    }
+
+
+def test_metrics_of_a_known_episode() -> None:
+    s = series()
+    d_s = np.array([0.3, 0.3])
+    m = compute_metrics(s, a_br=2.0, safety_distance=d_s, q_mid=np.zeros(7), dt=DT)
+    # h of link 1 at t: sqrt(2 * 2 * (D - 0.3)) - 0.2 before 0.5 s; minimal at t = 0.499 (last closing tick)
+    h1 = np.sqrt(4.0 * (0.5 - 0.2 * 0.499 - 0.3)) - 0.2
+    assert m["h_min"] == pytest.approx(h1, abs=1e-12)
+    assert m["h_min_t"] == pytest.approx(0.499)
+    assert m["h_min_link"] == 1
+    assert m["d_min_m"] == pytest.approx(0.4) and m["d_min_t"] == pytest.approx(0.5)
+    assert m["d_surface_min_m"] == pytest.approx(0.15)
+    # TTC at the highest-risk instant: surface 0.5 - 0.0998 - 0.25 over 0.2 m/s
+    assert m["ttc_s"] == pytest.approx((0.5 - 0.2 * 0.499 - 0.25) / 0.2, abs=1e-12)
+    np.testing.assert_allclose(m["qp_active_intervals"], [[0.1, 0.2], [0.7, 1.0]], atol=1e-12)
+    assert m["qp_active_ticks"] == 400 and m["qp_infeasible_ticks"] == 99
+    assert m["contacts"] == 12 and m["contact_events"] == 2
+    assert m["torque_saturation_ticks"] == 10 and m["rate_limit_ticks"] == 0
+    assert m["tank_min"] == pytest.approx(1.0 - 0.5 * 0.999)
+    assert m["task_error_max_m"] == pytest.approx(0.001) and m["task_error_final_rad"] == 0.0
+    qn = np.linalg.norm(np.linspace(0.0, 1.0, 7))
+    assert m["q_mid_dist_max"] == pytest.approx(qn) and m["q_mid_dist_mean"] == pytest.approx(qn * (1 - 0.4995))
+    assert m["controller_h_min"] == pytest.approx(0.5)
+    assert m["steps"] == 1000 and m["duration_s"] == pytest.approx(1.0)
+
+
+def test_receding_at_the_highest_risk_instant_has_no_ttc() -> None:
+    s = series()
+    s["closing"][:, 1] = 0.05  # never closing
+    m = compute_metrics(s, a_br=2.0, safety_distance=np.array([0.3, 0.3]), q_mid=np.zeros(7), dt=DT)
+    assert m["ttc_s"] is None
+
+
+def test_barrier_continues_below_the_safety_distance() -> None:
+    h = barrier(np.array([0.35, 0.3, 0.25]), np.full(3, 0.3), np.zeros(3), 2.0)
+    np.testing.assert_allclose(h, [np.sqrt(0.2), 0.0, -np.sqrt(0.2)])
+
+
+def test_intervals_edges() -> None:
+    t = np.arange(5) * 0.1
+    assert intervals(np.array([1, 1, 0, 0, 1], bool), t, 0.5) == [[0.0, pytest.approx(0.2)], [pytest.approx(0.4), 0.5]]
+    assert intervals(np.zeros(5, bool), t, 0.5) == []
+
+
+def test_main_task_deviation() -> None:
+    a, b = series(), series()
+    b["tip_position"] = b["tip_position"] + [0.0, 0.002, 0.0]
+    b["tip_quat"] = np.tile(quat_from_rpy([0.0, 0.0, 0.01]), (1000, 1))
+    dm, drad = main_task_deviation(a, b)
+    assert dm == pytest.approx(0.002) and drad == pytest.approx(0.01)

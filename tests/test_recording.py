@@ -1,0 +1,454 @@
+"""The MCAP recording, decoded with the PyPI `mcap` reader, `mcap_protobuf` and `foxglove-schemas-protobuf`
+(independent of the Rust writer): channels, schemas, times, frames, scene geometry, colours, metadata, and
+a killed run. The controller is stepped open loop along a scripted joint motion with a head approaching
+the elbow, so that every signal moves."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+from mcap.decoder import DecoderFactory as McapDecoderFactory
+from mcap.exceptions import EndOfFile
+from mcap.reader import NonSeekingReader, make_reader
+from mcap.records import Metadata
+from mcap.stream_reader import StreamReader
+from mcap_protobuf.decoder import DecoderFactory
+
+import nscbf
+
+DT = 1e-3
+TICKS = 150
+VISUAL_EVERY = 10
+HEAD_RADIUS = 0.1
+METADATA = {
+    "scenario": {"file": "scenarios/x.toml", "name": "x", "toml": "[task]\nduration = 0.15\n", "seed": "3"},
+    "run": {"variant": "ns_qp", "nscbf": nscbf.__version__},
+}
+PROTOBUF_TOPICS = {"/tf": "foxglove.FrameTransforms", "/scene": "foxglove.SceneUpdate", "/log": "foxglove.Log"}
+JSON_TOPICS = {"/joint_states": "nscbf.JointStates", "/controller": "nscbf.NominalTelemetry",
+               "/safety": "nscbf.SafetyTelemetry", "/truth": "nscbf.Truth"}
+TRUTH_SCHEMA = {"type": "object", "properties": {"t": {"type": "number"}, "k": {"type": "integer"}},
+                "required": ["t", "k"], "additionalProperties": False}
+
+
+def ns(t: float) -> int:
+    return round(t * 1e9)
+
+
+def quat_wxyz(r: np.ndarray) -> np.ndarray:
+    """Rotation matrix -> unit quaternion [w, x, y, z] (Shepperd's method)."""
+    tr = np.trace(r)
+    i = int(np.argmax([tr, r[0, 0], r[1, 1], r[2, 2]]))
+    if i == 0:
+        w = math.sqrt(1.0 + tr) / 2
+        q = [w, (r[2, 1] - r[1, 2]) / (4 * w), (r[0, 2] - r[2, 0]) / (4 * w), (r[1, 0] - r[0, 1]) / (4 * w)]
+    else:
+        a, b, c = [(0, 1, 2), (1, 2, 0), (2, 0, 1)][i - 1]
+        s = math.sqrt(1.0 + r[a, a] - r[b, b] - r[c, c]) * 2
+        v = [0.0, 0.0, 0.0]
+        v[a] = s / 4
+        v[b] = (r[b, a] + r[a, b]) / s
+        v[c] = (r[c, a] + r[a, c]) / s
+        q = [(r[c, b] - r[b, c]) / s, *v]
+    return np.array(q) / np.linalg.norm(q)
+
+
+def rot_xyzw(q) -> np.ndarray:
+    """A protobuf Quaternion (x, y, z, w) -> rotation matrix."""
+    return quat_matrix(q.w, q.x, q.y, q.z)
+
+
+def quat_matrix(w: float, x: float, y: float, z: float) -> np.ndarray:
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    assert abs(n - 1) < 1e-9, "unit quaternion"
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def vec(v) -> np.ndarray:
+    return np.array([v.x, v.y, v.z])
+
+
+def documented_color(h: float) -> tuple[float, float, float, float]:
+    """docs/recording.md's colour map, written again here from the table (h_green = 0.5 m/s)."""
+    if h is None or not math.isfinite(h):
+        return (0.5, 0.5, 0.5, 1.0)
+    if h < 0:
+        return (1.0, 0.0, 0.0, 1.0)
+    s = min(h / 0.5, 1.0)
+    return (1.0 - s, 1.0 - 0.2 * s, 0.0, 1.0)
+
+
+# A JSON Schema checker for the keywords our schemas use; any other keyword fails the test, so that nothing
+# is silently unchecked (the `jsonschema` package is not a dependency).
+KNOWN = {"$schema", "title", "description", "type", "$defs", "$ref", "properties", "required",
+         "additionalProperties", "items", "minItems", "maxItems", "enum", "minimum"}
+TYPES = {
+    "number": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
+    "integer": lambda v: isinstance(v, int) and not isinstance(v, bool),
+    "boolean": lambda v: isinstance(v, bool),
+    "string": lambda v: isinstance(v, str),
+    "array": lambda v: isinstance(v, list),
+    "object": lambda v: isinstance(v, dict),
+    "null": lambda v: v is None,
+}
+
+
+def validate(value, schema: dict, root: dict, path: str = "$") -> None:
+    unknown = set(schema) - KNOWN
+    assert not unknown, f"{path}: schema keywords the checker does not know: {unknown}"
+    if "$ref" in schema:
+        ref = schema["$ref"]
+        assert ref.startswith("#/$defs/"), ref
+        validate(value, root["$defs"][ref.removeprefix("#/$defs/")], root, path)
+    if "type" in schema:
+        types = schema["type"] if isinstance(schema["type"], list) else [schema["type"]]
+        assert any(TYPES[t](value) for t in types), f"{path}: {value!r} is not {types}"
+    if "enum" in schema:
+        assert value in schema["enum"], f"{path}: {value!r} not in {schema['enum']}"
+    if "minimum" in schema and TYPES["number"](value):
+        assert value >= schema["minimum"], f"{path}: {value} < {schema['minimum']}"
+    if isinstance(value, list):
+        assert len(value) >= schema.get("minItems", 0), f"{path}: too short"
+        assert len(value) <= schema.get("maxItems", len(value)), f"{path}: too long"
+        for i, v in enumerate(value):
+            if "items" in schema:
+                validate(v, schema["items"], root, f"{path}[{i}]")
+    if isinstance(value, dict):
+        props = schema.get("properties", {})
+        missing = set(schema.get("required", [])) - set(value)
+        assert not missing, f"{path}: missing {missing}"
+        if schema.get("additionalProperties") is False:
+            extra = set(value) - set(props)
+            assert not extra, f"{path}: keys not in the schema: {extra}"
+        for k, v in value.items():
+            if k in props:
+                validate(v, props[k], root, f"{path}.{k}")
+
+
+def test_the_checker_rejects_what_it_should():
+    schema = {"type": "object", "properties": {"a": {"type": "array", "items": {"type": "number"}, "minItems": 2}},
+              "required": ["a"], "additionalProperties": False}
+    validate({"a": [1.0, 2]}, schema, schema)
+    for bad in [{"a": [1.0]}, {"a": [1.0, "x"]}, {"a": [1.0, 2.0], "b": 1}, {}, {"a": [True, 1.0]}]:
+        with pytest.raises(AssertionError):
+            validate(bad, schema, schema)
+
+
+@pytest.fixture(scope="module")
+def episode(model, tmp_path_factory):
+    """Records TICKS ticks and returns what was fed in, per tick, beside the file's path."""
+    path = tmp_path_factory.mktemp("rec") / "episode.mcap"
+    controller = nscbf.Controller(model, {}, DT)
+    q0 = model.q_mid.copy()
+    pose0 = model.pose(q0)
+    ref_pos, ref_quat = pose0[:3, 3].copy(), quat_wxyz(pose0[:3, :3])
+    elbow = model.frame_pose(q0, "panda_link4")[:3, 3]
+    head_start = elbow + np.array([0.6, 0.3, 0.1])
+    # The head ends a tenth of the way out, inside the safety margins: h takes both signs.
+    head_vel = (elbow - head_start) / (TICKS * DT) * 0.9
+    fed = {"q": [], "qd": [], "tau": [], "head": [], "telemetry": []}
+    controller.reset(q0)
+    with nscbf.Recorder(str(path), model, METADATA) as rec:
+        rec.register_json_channel("/truth", "nscbf.Truth", json.dumps(TRUTH_SCHEMA))
+        rec.log(0.0, "info", "episode start")
+        for k in range(TICKS):
+            t = k * DT
+            phase = 2 * math.pi * k / TICKS
+            q = q0 + 0.2 * math.sin(phase) * np.linspace(1.0, 0.4, 7)
+            qd = 0.2 * math.cos(phase) * 2 * math.pi / (TICKS * DT) * np.linspace(1.0, 0.4, 7)
+            head = head_start + head_vel * t
+            obstacles = np.array([[*head, *head_vel, HEAD_RADIUS]])
+            tau = controller.step(t, q, qd, ref_pos, ref_quat, np.zeros(3), np.zeros(3), obstacles)
+            rec.record_tick(t, controller, q, qd, obstacles, ref_pos, ref_quat, k % VISUAL_EVERY == 0)
+            rec.log_json("/truth", t, json.dumps({"t": t, "k": k}))
+            if k == TICKS // 2:
+                rec.log(t, "warning", "half way")
+            for key, v in (("q", q), ("qd", qd), ("tau", tau.copy()), ("head", head)):
+                fed[key].append(v)
+            fed["telemetry"].append(controller.telemetry())
+        rec.log((TICKS - 1) * DT, "info", "episode end")
+    return path, fed, ref_pos, ref_quat
+
+
+class JsonDecoderFactory(McapDecoderFactory):
+    """Parses messages of encoding "json" whose schema encoding is "jsonschema"."""
+
+    def decoder_for(self, message_encoding, schema):
+        if message_encoding == "json" and schema is not None and schema.encoding == "jsonschema":
+            return json.loads
+        return None
+
+
+def read_all(path):
+    """{topic: [(schema, channel, message, decoded)]} with protobuf decoded, JSON parsed."""
+    out = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory(), JsonDecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages(log_time_order=False):
+            out.setdefault(channel.topic, []).append((schema, channel, message, decoded))
+    return out
+
+
+def test_every_channel_is_present_with_its_schema_and_message_count(episode):
+    path, _, _, _ = episode
+    topics = read_all(path)
+    assert set(topics) == set(PROTOBUF_TOPICS) | set(JSON_TOPICS)
+    for topic, name in PROTOBUF_TOPICS.items():
+        schema, channel = topics[topic][0][:2]
+        assert (channel.message_encoding, schema.encoding, schema.name) == ("protobuf", "protobuf", name)
+    for topic, name in JSON_TOPICS.items():
+        schema, channel = topics[topic][0][:2]
+        assert (channel.message_encoding, schema.encoding, schema.name) == ("json", "jsonschema", name)
+    for topic in ("/joint_states", "/controller", "/safety", "/truth"):
+        assert len(topics[topic]) == TICKS, topic
+    for topic in ("/tf", "/scene"):
+        assert len(topics[topic]) == TICKS // VISUAL_EVERY, topic
+    assert [m[3].message for m in topics["/log"]] == ["episode start", "half way", "episode end"]
+    assert [m[3].level for m in topics["/log"]] == [2, 3, 2]  # foxglove.Log.Level INFO, WARNING, INFO
+    assert all(m[3].name == "nscbf" for m in topics["/log"])
+
+
+def test_log_times_are_the_simulation_times_and_equal_the_message_timestamps(episode):
+    path, _, _, _ = episode
+    topics = read_all(path)
+    ticks = {ns(k * DT) for k in range(TICKS)}
+    for topic, items in topics.items():
+        for _, _, message, decoded in items:
+            assert message.log_time == message.publish_time, topic
+            assert message.log_time in ticks, (topic, message.log_time)
+            if topic == "/tf":
+                stamps = {tr.timestamp.ToNanoseconds() for tr in decoded.transforms}
+            elif topic == "/scene":
+                stamps = {e.timestamp.ToNanoseconds() for e in decoded.entities}
+            elif topic == "/log":
+                stamps = {decoded.timestamp.ToNanoseconds()}
+            elif topic == "/joint_states":
+                continue
+            else:
+                stamps = {ns(json.loads(message.data)["t"])}
+            assert stamps == {message.log_time}, topic
+    for k, (_, _, message, _) in enumerate(topics["/joint_states"]):
+        assert message.log_time == ns(k * DT)
+    for j, (_, _, message, _) in enumerate(topics["/tf"]):
+        assert message.log_time == ns(j * VISUAL_EVERY * DT)
+
+
+def test_json_messages_validate_against_the_schemas_stored_in_the_file(episode):
+    path, _, _, _ = episode
+    for topic, items in read_all(path).items():
+        if topic not in JSON_TOPICS:
+            continue
+        schema = json.loads(items[0][0].data)
+        for _, _, message, _ in items:
+            validate(json.loads(message.data), schema, schema, topic)
+
+
+def test_json_messages_carry_what_the_controller_computed(episode, model):
+    path, fed, _, _ = episode
+    topics = read_all(path)
+    for k in range(TICKS):
+        js = json.loads(topics["/joint_states"][k][2].data)
+        assert js["name"] == model.joint_names
+        # JSON numbers round-trip f64 exactly (shortest repr), so equality is exact.
+        assert js["position"] == fed["q"][k].tolist()
+        assert js["velocity"] == fed["qd"][k].tolist()
+        assert js["effort"] == fed["tau"][k].tolist()
+        c = json.loads(topics["/controller"][k][2].data)
+        assert c["tau"] == fed["tau"][k].tolist()
+        tel = fed["telemetry"][k]
+        for key in ("q_mid_dist", "z_dq", "v_n", "k_n", "d_n"):
+            assert c[key] == float(tel[key]), key
+        s = json.loads(topics["/safety"][k][2].data)
+        assert len(s["h"]) == len(model.capsules())
+        assert s["h_min"] == float(tel["h_min"])
+        assert json.loads(topics["/truth"][k][2].data) == {"t": k * DT, "k": k}
+
+
+def test_tf_frames_are_the_urdf_links_and_compose_to_the_model_poses(episode, model):
+    path, fed, _, _ = episode
+    links = model.link_names
+    for j, (_, _, message, decoded) in enumerate(read_all(path)["/tf"]):
+        children = [tr.child_frame_id for tr in decoded.transforms]
+        parents = [tr.parent_frame_id for tr in decoded.transforms]
+        assert children == links
+        assert parents == ["world", *links[:-1]]
+        world = {"world": np.eye(4)}
+        for tr in decoded.transforms:
+            t = np.eye(4)
+            t[:3, :3] = rot_xyzw(tr.rotation)
+            t[:3, 3] = vec(tr.translation)
+            world[tr.child_frame_id] = world[tr.parent_frame_id] @ t
+        expected = model.link_poses(fed["q"][j * VISUAL_EVERY])
+        for i, name in enumerate(links):
+            np.testing.assert_allclose(world[name], expected[i], atol=1e-9, err_msg=name)
+
+
+def test_scene_draws_capsules_head_reference_and_coloured_clearance_lines(episode, model):
+    path, fed, ref_pos, ref_quat = episode
+    topics = read_all(path)
+    safety = {m[2].log_time: json.loads(m[2].data) for m in topics["/safety"]}
+    capsules = model.capsules()
+    ids = [f"capsule/{c['name']}" for c in capsules] + ["obstacles", "reference", "clearances"]
+    ref_rot = quat_matrix(*ref_quat)
+    colours_seen = set()
+    for j, (_, _, message, decoded) in enumerate(topics["/scene"]):
+        entities = {e.id: e for e in decoded.entities}
+        assert [e.id for e in decoded.entities] == ids
+        for c in capsules:
+            e = entities[f"capsule/{c['name']}"]
+            a, b, r = np.asarray(c["a"]), np.asarray(c["b"]), c["radius"]
+            assert e.frame_id == c["link"] and e.frame_locked
+            (cyl,) = e.cylinders
+            length = np.linalg.norm(b - a)
+            np.testing.assert_allclose([cyl.size.x, cyl.size.y, cyl.size.z], [2 * r, 2 * r, length], atol=1e-12)
+            np.testing.assert_allclose(vec(cyl.pose.position), (a + b) / 2, atol=1e-12)
+            np.testing.assert_allclose(rot_xyzw(cyl.pose.orientation)[:, 2], (b - a) / length, atol=1e-12)
+            assert (cyl.bottom_scale, cyl.top_scale) == (1.0, 1.0)
+            ends = sorted([tuple(vec(s.pose.position)) for s in e.spheres])
+            assert ends == sorted([tuple(a), tuple(b)])
+            assert all(s.size.x == pytest.approx(2 * r) for s in e.spheres)
+        k = j * VISUAL_EVERY
+        (head,) = entities["obstacles"].spheres
+        np.testing.assert_allclose(vec(head.pose.position), fed["head"][k], atol=1e-12)
+        assert head.size.x == pytest.approx(2 * HEAD_RADIUS)
+        arrows = entities["reference"].arrows
+        assert len(arrows) == 3
+        for axis, arrow in enumerate(arrows):
+            np.testing.assert_allclose(vec(arrow.pose.position), ref_pos, atol=1e-12)
+            np.testing.assert_allclose(rot_xyzw(arrow.pose.orientation)[:, 0], ref_rot[:, axis], atol=1e-9)
+        (line,) = entities["clearances"].lines
+        assert line.type == 2  # LINE_LIST
+        s = safety[message.log_time]
+        pairs = [i for i, o in enumerate(s["obstacle"]) if o >= 0]
+        assert len(line.points) == 2 * len(pairs) == len(line.colors)
+        for n, i in enumerate(pairs):
+            np.testing.assert_allclose(vec(line.points[2 * n]), fed["head"][k], atol=1e-12)
+            np.testing.assert_allclose(vec(line.points[2 * n + 1]), s["rho"][i], atol=1e-12)
+            for colour in line.colors[2 * n: 2 * n + 2]:
+                got = (colour.r, colour.g, colour.b, colour.a)
+                assert got == pytest.approx(documented_color(s["h"][i]), abs=1e-12)
+                colours_seen.add("red" if s["h"][i] < 0 else "not red")
+    assert colours_seen == {"red", "not red"}, "both sides of the colour map are exercised"
+
+
+def test_metadata_records_are_stored(episode):
+    path, _, _, _ = episode
+    with open(path, "rb") as f:
+        stored = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+    assert stored == METADATA
+
+
+def test_bad_arguments_raise_value_errors_naming_them(model, tmp_path):
+    controller = nscbf.Controller(model, {}, DT)
+    q = model.q_mid.copy()
+    controller.reset(q)
+    head = np.array([[0.6, 0.3, 0.5, 0, 0, 0, HEAD_RADIUS]])
+    controller.step(0.0, q, np.zeros(7), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3), head)
+    rec = nscbf.Recorder(str(tmp_path / "bad.mcap"), model, {})
+    args = dict(t=0.0, controller=controller, q=q, qd=np.zeros(7), obstacles=head, ref_position=np.zeros(3),
+                ref_quat=np.array([1.0, 0, 0, 0]), visuals=True)
+    for name, bad in [("q", np.zeros(6)), ("qd", np.full(7, np.nan)), ("obstacles", np.zeros((1, 6))),
+                      ("ref_position", np.array([0, 0, np.inf])), ("ref_quat", np.zeros(4)), ("t", -1.0)]:
+        with pytest.raises(ValueError, match=name if name != "t" else "time"):
+            rec.record_tick(**{**args, name: bad})
+    with pytest.raises(ValueError, match="/nope"):
+        rec.log_json("/nope", 0.0, "{}")
+    rec.register_json_channel("/x", "X", "{}")
+    with pytest.raises(ValueError, match="/x"):
+        rec.register_json_channel("/x", "X", "{}")
+    with pytest.raises(ValueError, match="/x"):
+        rec.log_json("/x", 0.0, "{not json")
+    with pytest.raises(ValueError, match="level"):
+        rec.log(0.0, "verbose", "no such level")
+    rec.record_tick(**args)  # the good call still works after the rejected ones
+    rec.close()
+    rec.close()  # closing twice is harmless
+    with pytest.raises(ValueError, match="closed"):
+        rec.log(0.0, "info", "after close")
+    with pytest.raises(ValueError, match="metadata"):
+        nscbf.Recorder(str(tmp_path / "m.mcap"), model, {"scenario": {"seed": 3}})
+    with pytest.raises(OSError, match="no-such-dir"):
+        nscbf.Recorder(str(tmp_path / "no-such-dir" / "x.mcap"), model, {})
+    # Only the accepted tick reached the file.
+    topics = read_all(tmp_path / "bad.mcap")
+    assert {t: len(v) for t, v in topics.items()} == {"/joint_states": 1, "/controller": 1, "/safety": 1,
+                                                        "/tf": 1, "/scene": 1}
+
+
+def test_two_recorders_in_one_process_keep_their_own_messages(model, tmp_path):
+    a = nscbf.Recorder(str(tmp_path / "a.mcap"), model, {})
+    b = nscbf.Recorder(str(tmp_path / "b.mcap"), model, {})
+    for k in range(5):
+        a.log(k * DT, "info", "a")
+        b.log(k * DT, "info", "b")
+        b.log(k * DT, "info", "b")
+    a.close()
+    b.close()
+    for name, n in (("a", 5), ("b", 10)):
+        logs = read_all(tmp_path / f"{name}.mcap")["/log"]
+        assert [m[3].message for m in logs] == [name] * n
+
+
+KILLED = textwrap.dedent("""
+    import os, signal, sys
+    import nscbf
+    model = nscbf.RobotModel.from_urdf(sys.argv[1])
+    rec = nscbf.Recorder(sys.argv[2], model, {"scenario": {"name": "killed"}})
+    rec.register_json_channel("/truth", "nscbf.Truth", '{"type": "object"}')
+    flushed, total = int(sys.argv[3]), int(sys.argv[4])
+    for i in range(total):
+        rec.log_json("/truth", i * 1e-3, '{"i": %d, "pad": "%s"}' % (i, "x" * 200))
+        if i + 1 == flushed:
+            rec.flush()
+    os.kill(os.getpid(), signal.SIGKILL)  # no close, no destructors, no atexit
+""")
+
+
+def linear_scan(path):
+    """Every message a linear reader gets from a file that may end mid-record; and whether it ended cleanly."""
+    out = []
+    with open(path, "rb") as f:
+        try:
+            for _, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
+                out.append((channel.topic, message))
+        except EndOfFile:
+            return out, False
+    return out, True
+
+
+def test_a_killed_run_leaves_its_earlier_messages_readable(urdf_path, tmp_path):
+    path = tmp_path / "killed.mcap"
+    flushed, total = 300, 2000  # 2000 messages of ~240 bytes: several 128 KiB chunks, the last one open
+    proc = subprocess.run([sys.executable, "-c", KILLED, str(urdf_path), str(path), str(flushed), str(total)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == -9, proc.stderr  # it really died by SIGKILL
+    data = path.read_bytes()
+    assert not data.endswith(b"\x89MCAP0\r\n"), "a killed run has no footer"
+    messages, clean = linear_scan(path)
+    assert not clean
+    truth = [m for topic, m in messages if topic == "/truth"]
+    # Everything before the flush, plus every chunk completed after it, but not the open last chunk.
+    assert flushed < len(truth) < total, len(truth)
+    assert total - len(truth) <= 128 * 1024 // 240 + 1
+    for i, m in enumerate(truth):
+        assert json.loads(m.data)["i"] == i, "a prefix, in order"
+        assert m.log_time == ns(i * 1e-3)
+    # The metadata written at creation survives too.
+    metadata = []
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f).records:
+                if isinstance(record, Metadata):
+                    metadata.append((record.name, dict(record.metadata)))
+        except EndOfFile:
+            pass
+    assert metadata == [("scenario", {"name": "killed"})]
