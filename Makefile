@@ -24,7 +24,8 @@ build: $(VENV)/.deps
 run: setup
 	$(VENV)/bin/nscbf run $(SCENARIO) --out $(OUT)
 
-test: setup test-rs test-py
+# `check` runs every shipped scenario against its expectations and baselines (the regression gate).
+test: setup test-rs test-py check
 
 test-rs:
 	cargo test --workspace --release
@@ -33,7 +34,7 @@ test-py: setup
 	$(PY) -m pytest -q
 
 check: setup
-	$(VENV)/bin/nscbf check
+	$(VENV)/bin/nscbf check --quiet
 
 bench: setup
 	cargo bench --workspace

@@ -160,7 +160,8 @@ def test_failing_episode_exits_1_and_logs_the_error(tmp_path: Path, capsys, monk
     assert code == 1
     assert err.startswith("nscbf: error: episode ns_qp failed: t = 0.050 s: MuJoCo warning mjWARN_BADQACC"), err
     metrics = json.loads((tmp_path / "o" / "tiny.metrics.json").read_text())
-    assert "mjWARN_BADQACC" in metrics["error"] and metrics["steps"] == 50
+    # ticks 0..50 were seen and recorded; integrating tick 50 is what failed
+    assert "mjWARN_BADQACC" in metrics["error"] and metrics["steps"] == 51
     with open(tmp_path / "o" / "tiny.mcap", "rb") as f:
         logs = [Log.FromString(m.data) for _, ch, m in make_reader(f).iter_messages(topics=["/log"])]
     errors = [l.message for l in logs if l.level == Log.Level.ERROR]

@@ -135,6 +135,6 @@ def test_join_boxes_tank_stays_above_delta(join_boxes) -> None:
     res = join_boxes["ns_qp"]
     sc = scn.load(REPO / "scenarios" / "join_boxes.toml")
     controller = scn.make_controller(sc, scn.load_model(sc), "ns_qp")
-    delta = runner.controller_settings(controller, sc)["safety"]["tank"]["delta"]
+    delta = runner.controller_settings(controller)["safety"]["tank"]["delta"]
     assert np.all(res.series["tank"] >= delta)
     assert res.metrics["tank_min"] >= delta

@@ -202,6 +202,10 @@ def compare(p: Plan, metrics: dict[str, dict[str, Any]], baseline: dict[str, dic
         m = metrics.get(v, {})
         if "error" in m:
             rows.append(Row(p.name, v, "episode", "runs to its end", "failed", m["error"], False))
+        # Invariant of every scenario and variant: the energy tank never goes below delta (41).
+        if "tank_min" in m and "tank_delta" in m:
+            rows.append(Row(p.name, v, "tank_min", f">= delta {_fmt(m['tank_delta'])}", _fmt(m["tank_min"]),
+                            _fmt(m["tank_min"] - m["tank_delta"]), m["tank_min"] >= m["tank_delta"]))
         for metric, cond in p.expect[v].items():
             got = m.get(metric, _MISSING)
             if got is _MISSING:

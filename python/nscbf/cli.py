@@ -2,7 +2,7 @@
 
 Exit codes: 0 success, 1 an episode failed (the recording ends with an error /log entry), 2 bad input
 (scenario file, key or argument; nothing is written). Errors go to stderr as `nscbf: error: ...`.
-Subcommands register themselves in SUBCOMMANDS (issue 4 adds `check` and `report` there).
+Subcommands: run, check (the regression gate), report (figures from recordings).
 """
 
 from __future__ import annotations
@@ -22,7 +22,8 @@ and the operator's head; the Rust controller runs at 1 kHz against the MuJoCo pl
 is recorded to MCAP (open it in Foxglove) with ground-truth metrics in JSON."""
 
 EPILOG = """\
-exit codes: 0 success, 1 an episode failed, 2 bad input (file, key or argument).
+exit codes: 0 success, 1 an episode failed or `check` found a metric out of bounds, 2 bad input
+(file, key or argument).
 Run `nscbf run --help` for what a run writes."""
 
 RUN_DESCRIPTION = """\
@@ -82,7 +83,19 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 #: name -> (adds the subparser). Each subparser sets `func(args) -> exit code`.
-SUBCOMMANDS: dict[str, Callable[[Any], None]] = {"run": _add_run}
+def _add_check(sub: Any) -> None:
+    from nscbf.check import add_check_parser
+
+    add_check_parser(sub)
+
+
+def _add_report(sub: Any) -> None:
+    from nscbf.report import add_report_parser
+
+    add_report_parser(sub)
+
+
+SUBCOMMANDS: dict[str, Callable[[Any], None]] = {"run": _add_run, "check": _add_check, "report": _add_report}
 
 SUMMARY_COLUMNS = (
     ("variant", "variant", "{}"),

@@ -313,63 +313,20 @@ def aligned_series(rec: Recording, names: Iterable[str], *, missing_ok: bool = F
 
 
 def series_for_metrics(rec: Recording) -> dict[str, np.ndarray]:
-    """Exactly the per-tick arrays compute_metrics takes (python/nscbf/metrics.py), from the recording.
-    For a recording whose /truth channel lacks the task reference (older runner), ref_position and
-    ref_quat are rebuilt from its scenario file (the runner's own trajectory code, deterministic)."""
-    s = aligned_series(rec, METRICS_SERIES, missing_ok=True)
-    if "ref_position" not in s or "ref_quat" not in s:
-        ref = _scenario_context(rec)["trajectory"].sample(s["t"])
-        s["ref_position"], s["ref_quat"] = ref.position, ref.quat
-    lacking = [n for n in METRICS_SERIES if n not in s]
-    if lacking:
-        raise RecordingError(f"{rec.path}: the recording has no "
-                             + ", ".join(f"{n} ({'.'.join(SERIES[n])})" for n in lacking))
+    """Exactly the per-tick arrays compute_metrics takes (python/nscbf/metrics.py), from the recording."""
+    s = aligned_series(rec, METRICS_SERIES)
     return {n: s[n] for n in METRICS_SERIES}
 
 
 def metrics_params(rec: Recording) -> dict[str, Any]:
-    """compute_metrics' keyword arguments (a_br, safety_distance, q_mid, dt) for this recording: from the
-    metadata record METRICS_RECORD when the runner wrote it, else rebuilt from the scenario file."""
-    sc_meta = rec.metadata.get("scenario", {})
-    try:
-        dt = 1.0 / int(sc_meta["control_rate_hz"])
-    except (KeyError, ValueError, ZeroDivisionError):
-        raise RecordingError(f"{rec.path}: metadata scenario.control_rate_hz missing or not an integer") from None
+    """compute_metrics' keyword arguments (a_br, safety_distance, q_mid, dt), from the metadata record
+    METRICS_RECORD that the runner writes."""
     md = rec.metadata.get(METRICS_RECORD, {})
-    if {"a_br", "safety_distance", "q_mid"} <= md.keys():
-        try:
-            return {"a_br": float(md["a_br"]), "safety_distance": np.asarray(json.loads(md["safety_distance"]), float),
-                    "q_mid": np.asarray(json.loads(md["q_mid"]), float), "dt": dt}
-        except (ValueError, TypeError) as e:
-            raise RecordingError(f"{rec.path}: metadata {METRICS_RECORD}: {e}") from None
-    ctx = _scenario_context(rec)
-    return {"a_br": ctx["a_br"], "safety_distance": ctx["safety_distance"], "q_mid": ctx["q_mid"], "dt": dt}
-
-
-_CONTEXT: dict[tuple[str, str], dict[str, Any]] = {}
-
-
-def _scenario_context(rec: Recording) -> dict[str, Any]:
-    """Fallback for recordings that lack the reference or the metrics metadata: the scenario file named in
-    the metadata, loaded as the runner loads it (cached per file and variant)."""
-    from nscbf import runner, scenario as scn
-
-    file = rec.metadata.get("scenario", {}).get("file", "")
-    key = (file, rec.variant)
-    if key in _CONTEXT:
-        return _CONTEXT[key]
-    if not file or not Path(file).is_file():
-        raise RecordingError(f"{rec.path}: the recording lacks the task reference or the '{METRICS_RECORD}' "
-                             f"metadata, and its scenario file {file!r} is not there to rebuild them")
-    sc = scn.load(file)
-    model = scn.load_model(sc)
-    controller = scn.make_controller(sc, model, rec.variant if rec.variant != "unknown" else "ns_qp")
-    radii = np.array([c["radius"] for c in model.capsules()])
-    ctx = {
-        "trajectory": runner.task_trajectory(sc, model),
-        "a_br": float(runner.controller_settings(controller, sc)["safety"]["a_br"]),
-        "safety_distance": radii + sc.head.radius,
-        "q_mid": np.asarray(model.q_mid),
-    }
-    _CONTEXT[key] = ctx
-    return ctx
+    lacking = {"a_br", "safety_distance", "q_mid", "dt"} - md.keys()
+    if lacking:
+        raise RecordingError(f"{rec.path}: metadata '{METRICS_RECORD}' lacks {', '.join(sorted(lacking))}")
+    try:
+        return {"a_br": float(md["a_br"]), "safety_distance": np.asarray(json.loads(md["safety_distance"]), float),
+                "q_mid": np.asarray(json.loads(md["q_mid"]), float), "dt": float(md["dt"])}
+    except (ValueError, TypeError) as e:
+        raise RecordingError(f"{rec.path}: metadata {METRICS_RECORD}: {e}") from None

@@ -57,8 +57,11 @@ TRUTH_SCHEMA = {
         "contacts": {"type": "integer", "description": "head-robot contacts in MuJoCo"},
         "tip_position": {"type": "array", "items": {"type": "number"}},
         "tip_quat": {"type": "array", "items": {"type": "number"}, "description": "[w, x, y, z]"},
+        "ref_position": {"type": "array", "items": {"type": "number"}, "description": "task reference (m)"},
+        "ref_quat": {"type": "array", "items": {"type": "number"}, "description": "task reference [w, x, y, z]"},
     },
-    "required": ["t", "surface", "centre", "closing", "h", "h_min", "contacts", "tip_position", "tip_quat"],
+    "required": ["t", "surface", "centre", "closing", "h", "h_min", "contacts", "tip_position", "tip_quat",
+                 "ref_position", "ref_quat"],
 }
 
 
@@ -160,8 +163,16 @@ def make_plant(sc: scn.Scenario, model: Any) -> Plant:
                  timestep=sc.dt)
 
 
-def metadata(sc: scn.Scenario, variant: str, links: list[str]) -> dict[str, dict[str, str]]:
+def metadata(sc: scn.Scenario, variant: str, links: list[str], controller: Any, model: Any,
+             safety_distance: np.ndarray) -> dict[str, dict[str, str]]:
+    """MCAP metadata: the scenario (full text), versions, and every parameter the metrics need, so that a
+    recording alone reproduces its metrics file."""
+    settings = controller_settings(controller)
     return {
+        "controller": {"settings": json.dumps(settings)},
+        "metrics": {"a_br": repr(float(settings["safety"]["a_br"])),
+                    "safety_distance": json.dumps(np.asarray(safety_distance).tolist()),
+                    "q_mid": json.dumps(np.asarray(model.q_mid).tolist()), "dt": repr(sc.dt)},
         "scenario": {"file": str(sc.path), "name": sc.name, "seed": str(sc.seed), "toml": sc.text,
                      "duration_s": repr(sc.duration), "control_rate_hz": str(sc.control_rate_hz)},
         "run": {"variant": variant, "nscbf": nscbf.__version__, "mujoco": mujoco.__version__,
@@ -182,7 +193,7 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path, progress: b
     plant = make_plant(sc, model)
     sensor = sensor or Sensor()
     links = plant.link_names
-    a_br = float(controller_settings(controller, sc)["safety"]["a_br"])
+    a_br = float(controller_settings(controller)["safety"]["a_br"])
     r_links = np.array([c["radius"] for c in model.capsules()])
     safety_distance = r_links + sc.head.radius
 
@@ -198,7 +209,7 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path, progress: b
     out_dir.mkdir(parents=True, exist_ok=True)
     mcap_path = out_dir / f"{stem}.mcap"
     metrics_path = out_dir / f"{stem}.metrics.json"
-    recorder = nscbf.Recorder(str(mcap_path), model, metadata(sc, variant, links))
+    recorder = nscbf.Recorder(str(mcap_path), model, metadata(sc, variant, links, controller, model, safety_distance))
     recorder.register_json_channel("/truth", "nscbf.Truth", json.dumps(TRUTH_SCHEMA))
 
     q0 = np.asarray(sc.robot.q0, dtype=float)
@@ -241,6 +252,7 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path, progress: b
                 "t": t, "surface": truth["surface"].tolist(), "centre": truth["centre"].tolist(),
                 "closing": truth["closing"].tolist(), "h": h.tolist(), "h_min": float(h.min()),
                 "contacts": int(truth["contacts"]), "tip_position": tip_p.tolist(), "tip_quat": tip_q.tolist(),
+                "ref_position": ref.position[k].tolist(), "ref_quat": ref.quat[k].tolist(),
             }))
             active, infeasible = bool(tel["qp_active"]), bool(tel["infeasible"])
             if active != prev_active:
@@ -249,8 +261,8 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path, progress: b
                 recorder.log(t, "warning", "QP infeasible: fallback applied" if infeasible else "QP feasible again")
             prev_active, prev_infeasible = active, infeasible
 
+            done = k + 1  # tick k is recorded: it counts even if integrating it fails
             plant.step(tau)
-            done = k + 1
             if k % 100 == 99:
                 bar.update(100)
     except (PlantError, EpisodeError) as e:
@@ -277,6 +289,7 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path, progress: b
                                        q_mid=np.asarray(model.q_mid), dt=sc.dt))
     else:
         metrics.update({"duration_s": 0.0, "steps": 0})
+    metrics["tank_delta"] = float(controller_settings(controller)["safety"]["tank"]["delta"])
     metrics["wall_s"] = wall
     metrics["steps_per_wall_s"] = done / wall if wall > 0 else None
     metrics["links"] = links
@@ -344,19 +357,6 @@ def _store(s: dict[str, np.ndarray], k: int, plant: Plant, truth: dict[str, Any]
     return h
 
 
-#: Interim: the Rust defaults (crates/nscbf-control/src/safety/settings.rs) of the settings the harness
-#: reads, used only while the binding has no Controller.settings(); remove then.
-_INTERIM_DEFAULTS = {"safety": {"a_br": 1.0, "tank": {"delta": 0.01}}}
-
-
-def controller_settings(controller: Any, scenario: scn.Scenario | None = None) -> dict[str, Any]:
-    """The controller's effective settings (every default filled in)."""
-    settings = getattr(controller, "settings", None)
-    if settings is not None:
-        return dict(settings() if callable(settings) else settings)
-    merged = json.loads(json.dumps(_INTERIM_DEFAULTS))
-    given = scenario.controller_settings(controller.variant) if scenario is not None else {}
-    safety = given.get("safety", {})
-    merged["safety"]["a_br"] = safety.get("a_br", merged["safety"]["a_br"])
-    merged["safety"]["tank"]["delta"] = safety.get("tank", {}).get("delta", merged["safety"]["tank"]["delta"])
-    return merged
+def controller_settings(controller: Any) -> dict[str, Any]:
+    """The controller's effective settings (every default filled in), as the native side reports them."""
+    return dict(controller.settings())

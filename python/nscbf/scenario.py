@@ -72,7 +72,7 @@ class Scenario:
     head: Head
     boxes: tuple[Box, ...]
     controller: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
-    expect: Mapping[str, str] = field(default_factory=lambda: MappingProxyType({}))
+    expect: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
 
     @property
     def dt(self) -> float:
@@ -245,10 +245,18 @@ def load(path: str | Path) -> Scenario:
         raise ctx.error("controller.variant", "is chosen on the command line (--variant), not in the file")
     _check_finite(ctx, controller, "controller")
 
-    expect: dict[str, str] = {}
+    # [expect]: metric = "condition" for the method (ns_qp); [expect.<variant>] sub-tables for the others.
+    # The conditions themselves are parsed by nscbf.check, which owns their grammar.
+    expect: dict[str, Any] = {}
     if "expect" in doc:
         ex = ctx.any_table(doc["expect"], "expect")
-        expect = {k: ctx.string(v, f"expect.{k}") for k, v in ex.items()}
+        for k, v in ex.items():
+            if isinstance(v, dict):
+                if k not in VARIANTS:
+                    raise ctx.error(f"expect.{k}", f"unknown variant sub-table (choose from {', '.join(VARIANTS)})")
+                expect[k] = MappingProxyType({m: ctx.string(c, f"expect.{k}.{m}") for m, c in v.items()})
+            else:
+                expect[k] = ctx.string(v, f"expect.{k}")
 
     return Scenario(
         path=path, text=text, name=name, description=description, duration=duration, seed=seed,

@@ -5,13 +5,13 @@
 use std::fmt;
 use std::str::FromStr;
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::controller::safety_api::SafetySettings;
 use crate::error::SettingsError;
 
 /// Which controller runs (paper Sec. V, Fig. 4).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Variant {
     /// The method: null-space impedance with the safety QP varying k_n and d_n (`"ns_qp"`).
@@ -55,7 +55,7 @@ impl FromStr for Variant {
 }
 
 /// Settings of the q_D solver for (16) (`[controller.q_desired]`).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct QDesiredSettings {
     /// Newton iterations per tick at most (the solve is warm-started, 1-3 are typical).
@@ -75,7 +75,7 @@ impl Default for QDesiredSettings {
 /// All settings of the controller. Fields are private: construct with [`ControllerSettings::from_json`] or
 /// [`ControllerSettings::builder`], both of which validate. Joint torque and velocity limits come from the
 /// model, the control period `dt` is given to `Controller::new`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ControllerSettings {
     variant: Variant,
@@ -112,6 +112,13 @@ impl Default for ControllerSettings {
 }
 
 impl ControllerSettings {
+    /// The effective settings (defaults filled in) as JSON, in the same shape `from_json` reads.
+    /// Non-finite values (an infinite solver time limit) appear as null.
+    pub fn to_json(&self) -> String {
+        // Serialising plain numbers, strings and arrays cannot fail.
+        serde_json::to_string(self).unwrap_or_default()
+    }
+
     /// A builder starting from the defaults.
     pub fn builder() -> ControllerSettingsBuilder {
         ControllerSettingsBuilder { inner: Self::default() }

@@ -107,6 +107,11 @@ impl PyController {
         Ok(to_py_vector(py, &tau))
     }
 
+    /// The effective settings (every default filled in) as a dict shaped like the [controller] table.
+    fn settings<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        py.import("json")?.call_method1("loads", (self.inner.settings().to_json(),))
+    }
+
     /// The last tick's signals: the nominal fields and the safety layer's, in one dict. A safety key that
     /// also exists in the nominal telemetry with another value appears as "safety.<key>".
     fn telemetry<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {

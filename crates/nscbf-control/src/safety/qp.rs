@@ -23,7 +23,7 @@ use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
 };
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::error::SettingsError;
 
@@ -31,7 +31,7 @@ use crate::error::SettingsError;
 pub const S_CAP: f64 = 1e3;
 
 /// Clarabel settings exposed to scenarios (`[controller.safety.solver]`); everything else is fixed.
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct QpSolverSettings {
     /// Interior-point iterations at most (Clarabel's `max_iter`).

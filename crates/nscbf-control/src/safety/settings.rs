@@ -3,14 +3,14 @@
 // `!(x > 0.0)` on purpose: a NaN must fail the check.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use super::alpha::PANDA_K_C;
 use super::qp::QpSolverSettings;
 use crate::error::SettingsError;
 
 /// Which obstacle velocity enters d/dt d_i.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ObstacleMotion {
     /// d_dot = n^T (J qd - v_o): the relative velocity of Fig. 1 (default).
@@ -21,7 +21,7 @@ pub enum ObstacleMotion {
 }
 
 /// What to do when the QP (45) has no accepted solution.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum InfeasiblePolicy {
     /// z = [-k_n, max(dd_prev, 0)]: the null-space spring is switched off, the damping kept at the larger of
@@ -33,7 +33,7 @@ pub enum InfeasiblePolicy {
 }
 
 /// The energy tank of (38)-(43) (`[controller.safety.tank]`).
-#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TankSettings {
     /// T at reset (J), in [delta, max].
@@ -51,7 +51,7 @@ impl Default for TankSettings {
 }
 
 /// All settings of the safety layer (`[controller.safety]`).
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SafetySettings {
     /// a_br of (31): the braking acceleration (m/s^2), > 0.
