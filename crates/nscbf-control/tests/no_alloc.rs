@@ -1,0 +1,120 @@
+//! The control tick allocates nothing of its own: a counting global allocator around the system one, and
+//! `Controller::step` run closed-loop on the model's own dynamics. With the head far away (no QP solve)
+//! a tick allocates nothing at all; with the head beside the elbow (a Clarabel solve every tick) the only
+//! allocations are Clarabel's own, measured here on a bare Clarabel solve of the same size (Clarabel
+//! 0.11.1 allocates once per `solve()` call, in its timing bookkeeping).
+#![allow(unsafe_code)] // the GlobalAlloc impl below; it only forwards to System and counts.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::path::Path;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+
+use nalgebra::Vector3;
+use nscbf_control::{ControlInput, Controller, ControllerSettings, Obstacle, TaskReference};
+use nscbf_model::{RobotData, RobotModel, Vec7};
+
+struct Counting;
+
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+// SAFETY: forwards every call unchanged to the system allocator; it only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+struct Loop {
+    model: Arc<RobotModel>,
+    controller: Controller,
+    data: RobotData,
+    q: Vec7,
+    qd: Vec7,
+    reference: TaskReference,
+    head: [Obstacle; 1],
+}
+
+impl Loop {
+    /// Runs `ticks` closed-loop ticks; returns (heap allocations during them, ticks with a Clarabel solve).
+    fn run(&mut self, ticks: usize) -> (usize, usize) {
+        let dt = 1e-3;
+        let mut solved = 0;
+        let before = ALLOCATIONS.load(Ordering::Relaxed);
+        for k in 0..ticks {
+            let input =
+                ControlInput { t: k as f64 * dt, q: self.q, qd: self.qd, reference: self.reference, obstacles: &self.head };
+            let tau = *self.controller.step(&input).expect("finite tick");
+            if self.controller.telemetry().safety.iterations > 0 {
+                solved += 1;
+            }
+            // Semi-implicit Euler on the model's own dynamics: M qdd = tau - C qd - G.
+            self.model.update(&mut self.data, &self.q, &self.qd);
+            let rhs = tau - self.data.coriolis * self.qd - self.data.gravity;
+            let qdd = self.data.mass.cholesky().expect("M is positive definite").solve(&rhs);
+            self.qd += qdd * dt;
+            self.q += self.qd * dt;
+        }
+        (ALLOCATIONS.load(Ordering::Relaxed) - before, solved)
+    }
+}
+
+/// Heap allocations of one warm `DefaultSolver::solve()` on a 2-variable QP with `rows` inequality rows.
+fn clarabel_allocations_per_solve(rows: usize) -> usize {
+    use clarabel::algebra::CscMatrix;
+    use clarabel::solver::{DefaultSettingsBuilder, DefaultSolver, IPSolver, SupportedConeT};
+    let p = CscMatrix::new(2, 2, vec![0, 1, 2], vec![0, 1], vec![1.0, 1.0]);
+    let a = CscMatrix::new(rows, 2, vec![0, rows, 2 * rows], (0..2).flat_map(|_| 0..rows).collect(), vec![1.0; 2 * rows]);
+    let b = vec![-1.0; rows];
+    let settings = DefaultSettingsBuilder::default().verbose(false).presolve_enable(false).build().expect("settings");
+    let mut solver = DefaultSolver::new(&p, &[0.0, 0.0], &a, &b, &[SupportedConeT::NonnegativeConeT(rows)], settings)
+        .expect("a valid QP");
+    solver.solve();
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    for _ in 0..100 {
+        solver.solve();
+    }
+    (ALLOCATIONS.load(Ordering::Relaxed) - before) / 100
+}
+
+#[test]
+fn step_allocates_nothing_of_its_own() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/panda.urdf");
+    let model = Arc::new(RobotModel::from_urdf_file(&path, "panda_link8").expect("the project's URDF loads"));
+    let controller =
+        Controller::new(model.clone(), ControllerSettings::default(), 1e-3).expect("default settings are valid");
+    // Start away from q_D so that the null-space spring swings the elbow, with the head beside the elbow.
+    let q = Vec7::from_column_slice(&[0.6, -0.3, 0.5, -2.2, 0.0, 2.0, 0.8]);
+    let mut data = RobotData::new(&model);
+    model.update_kinematics(&mut data, &q);
+    let reference = TaskReference::fixed(&data.tip_pose);
+    let elbow = data.frame_poses[model.frame_index("panda_link4").expect("link4 exists")].translation.vector;
+    let head = [Obstacle { position: elbow + Vector3::new(0.0, 0.3, 0.05), velocity: Vector3::zeros(), radius: 0.1 }];
+    let mut lp = Loop { model, controller, data, q, qd: Vec7::zeros(), reference, head };
+    lp.controller.reset(&q).expect("reset at a regular configuration");
+
+    lp.run(200); // warm-up: the first solves may size buffers once
+    let (allocations, solved) = lp.run(1000);
+    assert!(solved > 100, "the QP must actually be solved in the measured ticks (solved on {solved} of 1000)");
+    let per_solve = clarabel_allocations_per_solve(9);
+    assert!(per_solve <= 2, "Clarabel itself allocates {per_solve} times per solve");
+    assert_eq!(allocations, solved * per_solve, "{allocations} allocations in 1000 ticks, {solved} Clarabel solves");
+
+    // Head far away: every barrier row holds at z = 0, no solve, and the tick allocates nothing at all.
+    lp.head[0].position = elbow + Vector3::new(0.0, 3.0, 0.0);
+    lp.run(50);
+    let (allocations, solved) = lp.run(1000);
+    assert_eq!(solved, 0);
+    assert_eq!(allocations, 0, "{allocations} heap allocations in 1000 ticks without a solve");
+}
