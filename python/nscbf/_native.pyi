@@ -108,6 +108,8 @@ class Controller:
     def telemetry(self) -> dict[str, Any]:
         """The last tick's signals: tau (7,), task_error (6,), z_dq, v_n, k_n, d_n, dk_n, dd_n, q_d (7,),
         q_mid_dist, tank, alpha, qp_status, qp_active, infeasible, h (n_caps,), d (n_caps,), h_min, ..."""
+    def settings(self) -> dict[str, Any]:
+        """The effective settings (every default filled in), shaped like the [controller] table."""
     @property
     def variant(self) -> str: ...
 
