@@ -35,7 +35,7 @@ def series(n: int = 1000) -> dict[str, np.ndarray]:
 def test_metrics_of_a_known_episode() -> None:
     s = series()
     d_s = np.array([0.3, 0.3])
-    m = compute_metrics(s, a_br=2.0, safety_distance=d_s, q_mid=np.zeros(7), dt=DT)
+    m = compute_metrics(s, a_br=2.0, safety_distance=d_s, q_mid=np.zeros(7), dt=DT, tank_delta=0.01)
     # h of link 1 at t: sqrt(2 * 2 * (D - 0.3)) - 0.2 before 0.5 s; minimal at t = 0.499 (last closing tick)
     h1 = np.sqrt(4.0 * (0.5 - 0.2 * 0.499 - 0.3)) - 0.2
     assert m["h_min"] == pytest.approx(h1, abs=1e-12)
@@ -60,7 +60,7 @@ def test_metrics_of_a_known_episode() -> None:
 def test_receding_at_the_highest_risk_instant_has_no_ttc() -> None:
     s = series()
     s["closing"][:, 1] = 0.05  # never closing
-    m = compute_metrics(s, a_br=2.0, safety_distance=np.array([0.3, 0.3]), q_mid=np.zeros(7), dt=DT)
+    m = compute_metrics(s, a_br=2.0, safety_distance=np.array([0.3, 0.3]), q_mid=np.zeros(7), dt=DT, tank_delta=0.01)
     assert m["ttc_s"] is None
 
 

@@ -72,9 +72,10 @@ def compute_metrics(
     safety_distance: F64,
     q_mid: F64,
     dt: float,
+    tank_delta: float,
 ) -> dict[str, Any]:
     """Metrics of one episode (without identity keys such as scenario/variant/wall_s, which the
-    runner adds). safety_distance: (L,) D_s,i = r_link,i + r_o; q_mid: (7,)."""
+    runner adds). safety_distance: (L,) D_s,i = r_link,i + r_o; q_mid: (7,); tank_delta: the tank's floor."""
     t = np.asarray(series["t"], dtype=float)
     n = t.size
     if n == 0:
@@ -126,6 +127,7 @@ def compute_metrics(
         "qp_active_ticks": int(np.count_nonzero(series["qp_active"])),
         "qp_infeasible_ticks": int(np.count_nonzero(series["qp_infeasible"])),
         "tank_min": float(np.min(series["tank"])),
+        "tank_delta": float(tank_delta),
         "contacts": int(np.count_nonzero(contact_ticks)),
         "contact_events": events,
         "torque_saturation_ticks": int(np.count_nonzero(series["torque_saturated"])),

@@ -319,14 +319,15 @@ def series_for_metrics(rec: Recording) -> dict[str, np.ndarray]:
 
 
 def metrics_params(rec: Recording) -> dict[str, Any]:
-    """compute_metrics' keyword arguments (a_br, safety_distance, q_mid, dt), from the metadata record
+    """compute_metrics' keyword arguments (a_br, safety_distance, q_mid, dt, tank_delta), from the metadata record
     METRICS_RECORD that the runner writes."""
     md = rec.metadata.get(METRICS_RECORD, {})
-    lacking = {"a_br", "safety_distance", "q_mid", "dt"} - md.keys()
+    lacking = {"a_br", "safety_distance", "q_mid", "dt", "tank_delta"} - md.keys()
     if lacking:
         raise RecordingError(f"{rec.path}: metadata '{METRICS_RECORD}' lacks {', '.join(sorted(lacking))}")
     try:
         return {"a_br": float(md["a_br"]), "safety_distance": np.asarray(json.loads(md["safety_distance"]), float),
-                "q_mid": np.asarray(json.loads(md["q_mid"]), float), "dt": float(md["dt"])}
+                "q_mid": np.asarray(json.loads(md["q_mid"]), float), "dt": float(md["dt"]),
+                "tank_delta": float(md["tank_delta"])}
     except (ValueError, TypeError) as e:
         raise RecordingError(f"{rec.path}: metadata {METRICS_RECORD}: {e}") from None

@@ -172,7 +172,8 @@ def metadata(sc: scn.Scenario, variant: str, links: list[str], controller: Any, 
         "controller": {"settings": json.dumps(settings)},
         "metrics": {"a_br": repr(float(settings["safety"]["a_br"])),
                     "safety_distance": json.dumps(np.asarray(safety_distance).tolist()),
-                    "q_mid": json.dumps(np.asarray(model.q_mid).tolist()), "dt": repr(sc.dt)},
+                    "q_mid": json.dumps(np.asarray(model.q_mid).tolist()), "dt": repr(sc.dt),
+                    "tank_delta": repr(float(settings["safety"]["tank"]["delta"]))},
         "scenario": {"file": str(sc.path), "name": sc.name, "seed": str(sc.seed), "toml": sc.text,
                      "duration_s": repr(sc.duration), "control_rate_hz": str(sc.control_rate_hz)},
         "run": {"variant": variant, "nscbf": nscbf.__version__, "mujoco": mujoco.__version__,
@@ -193,7 +194,9 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path, progress: b
     plant = make_plant(sc, model)
     sensor = sensor or Sensor()
     links = plant.link_names
-    a_br = float(controller_settings(controller)["safety"]["a_br"])
+    settings = controller_settings(controller)
+    a_br = float(settings["safety"]["a_br"])
+    tank_delta = float(settings["safety"]["tank"]["delta"])
     r_links = np.array([c["radius"] for c in model.capsules()])
     safety_distance = r_links + sc.head.radius
 
@@ -286,10 +289,10 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path, progress: b
                                "scenario_file": str(sc.path)}
     if done > 0:
         metrics.update(compute_metrics(series, a_br=a_br, safety_distance=safety_distance,
-                                       q_mid=np.asarray(model.q_mid), dt=sc.dt))
+                                       q_mid=np.asarray(model.q_mid), dt=sc.dt,
+                                       tank_delta=tank_delta))
     else:
         metrics.update({"duration_s": 0.0, "steps": 0})
-    metrics["tank_delta"] = float(controller_settings(controller)["safety"]["tank"]["delta"])
     metrics["wall_s"] = wall
     metrics["steps_per_wall_s"] = done / wall if wall > 0 else None
     metrics["links"] = links

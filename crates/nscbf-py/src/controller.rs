@@ -114,30 +114,24 @@ impl PyController {
 
     /// The last tick's signals: the nominal fields and the safety layer's, in one dict. A safety key that
     /// also exists in the nominal telemetry with another value appears as "safety.<key>".
-    fn telemetry<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let json = guard(|| {
-            let tel = self.inner.telemetry();
-            let to_value = |v: serde_json::Result<serde_json::Value>| {
-                v.map_err(|e| PyRuntimeError::new_err(format!("telemetry serialisation failed: {e}")))
-            };
-            let mut merged = to_value(serde_json::to_value(tel.nominal))?;
-            let safety = to_value(serde_json::to_value(tel.safety))?;
-            if let (Some(out), serde_json::Value::Object(safety)) = (merged.as_object_mut(), safety) {
-                for (key, value) in safety {
-                    match out.get(&key) {
-                        None => {
-                            out.insert(key, value);
-                        }
-                        Some(v) if *v == value => {}
-                        Some(_) => {
-                            out.insert(format!("safety.{key}"), value);
-                        }
-                    }
-                }
+    fn telemetry<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        // Straight from the serde structs to Python objects (no JSON text in between: this runs every tick).
+        let tel = self.inner.telemetry();
+        let to_dict = |v: Result<Bound<'py, PyAny>, pythonize::PythonizeError>| -> PyResult<Bound<'py, PyDict>> {
+            v.map_err(|e| PyRuntimeError::new_err(format!("telemetry conversion failed: {e}")))?
+                .cast_into::<PyDict>()
+                .map_err(|e| PyRuntimeError::new_err(format!("telemetry is not a dict: {e}")))
+        };
+        let merged = to_dict(pythonize::pythonize(py, tel.nominal))?;
+        let safety = to_dict(pythonize::pythonize(py, tel.safety))?;
+        for (key, value) in safety.iter() {
+            match merged.get_item(&key)? {
+                None => merged.set_item(key, value)?,
+                Some(v) if v.eq(&value)? => {}
+                Some(_) => merged.set_item(format!("safety.{key}"), value)?,
             }
-            Ok(merged.to_string())
-        })?;
-        py.import("json")?.call_method1("loads", (json,))
+        }
+        Ok(merged)
     }
 
     /// "ns_qp", "no_qp" or "no_ns".
