@@ -53,23 +53,8 @@ pub(crate) fn matrix<const R: usize, const C: usize>(
 
 /// A (k, COLS) array of rows (k may be 0), checked; returned row-major as a Vec of rows.
 pub(crate) fn rows<const COLS: usize>(name: &str, a: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec<[f64; COLS]>> {
-    let shape = a.shape();
-    if shape[1] != COLS {
-        return Err(value_error(format!("{name}: expected shape (k, {COLS}), got ({}, {})", shape[0], shape[1])));
-    }
-    let view = a.as_array();
-    let mut out = Vec::with_capacity(shape[0]);
-    for r in 0..shape[0] {
-        let mut row = [0.0; COLS];
-        for (c, v) in row.iter_mut().enumerate() {
-            let x = view[[r, c]];
-            if !x.is_finite() {
-                return Err(value_error(format!("{name}: element [{r}, {c}] is {x}, must be finite")));
-            }
-            *v = x;
-        }
-        out.push(row);
-    }
+    let mut out = Vec::new();
+    rows_into(name, a, &mut out)?;
     Ok(out)
 }
 
