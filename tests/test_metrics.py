@@ -21,10 +21,11 @@ def series(n: int = 1000) -> dict[str, np.ndarray]:
     contacts[300:310] = 1
     contacts[400:402] = 2
     q = np.tile(np.linspace(0.0, 1.0, 7), (n, 1)) * (1 - t[:, None])
-    tip = np.c_[t, np.zeros(n), np.zeros(n)]
+    qd = np.tile(-np.linspace(0.0, 1.0, 7), (n, 1))  # dq/dt of q above
+    tip = np.c_[t * (1 + t), np.zeros(n), np.zeros(n)]  # speed 1 + 2t
     quat = np.tile(quat_from_rpy([0.0, 0.0, 0.0]), (n, 1))
     return {
-        "t": t, "q": q, "tip_position": tip, "tip_quat": quat, "ref_position": tip + [0, 0, 0.001],
+        "t": t, "q": q, "qd": qd, "tip_position": tip, "tip_quat": quat, "ref_position": tip + [0, 0, 0.001],
         "ref_quat": quat, "surface": surface, "centre": centre, "closing": closing, "contacts": contacts,
         "ctrl_h_min": np.linspace(1.0, 0.5, n), "qp_active": flags, "qp_infeasible": flags & (t > 0.9),
         "torque_saturated": np.arange(n) % 100 == 0, "rate_limited": np.zeros(n, dtype=bool),
@@ -35,7 +36,7 @@ def series(n: int = 1000) -> dict[str, np.ndarray]:
 def test_metrics_of_a_known_episode() -> None:
     s = series()
     d_s = np.array([0.3, 0.3])
-    m = compute_metrics(s, a_br=2.0, safety_distance=d_s, q_mid=np.zeros(7), dt=DT, tank_delta=0.01)
+    m = compute_metrics(s, a_br=2.0, safety_distance=d_s, q_mid=np.zeros(7), dt=DT, tank_delta=0.01, qd_max=np.full(7, 2.0))
     # h of link 1 at t: sqrt(2 * 2 * (D - 0.3)) - 0.2 before 0.5 s; minimal at t = 0.499 (last closing tick)
     h1 = np.sqrt(4.0 * (0.5 - 0.2 * 0.499 - 0.3)) - 0.2
     assert m["h_min"] == pytest.approx(h1, abs=1e-12)
@@ -50,17 +51,19 @@ def test_metrics_of_a_known_episode() -> None:
     assert m["contacts"] == 12 and m["contact_events"] == 2
     assert m["torque_saturation_ticks"] == 10 and m["rate_limit_ticks"] == 0
     assert m["tank_min"] == pytest.approx(1.0 - 0.5 * 0.999)
-    assert m["task_error_max_m"] == pytest.approx(0.001) and m["task_error_final_rad"] == 0.0
+    assert m["task_error_max_m"] == pytest.approx(0.001, abs=1e-12) and m["task_error_final_rad"] == 0.0
     qn = np.linalg.norm(np.linspace(0.0, 1.0, 7))
     assert m["q_mid_dist_max"] == pytest.approx(qn) and m["q_mid_dist_mean"] == pytest.approx(qn * (1 - 0.4995))
     assert m["controller_h_min"] == pytest.approx(0.5)
+    assert m["qd_limit_ratio_max"] == pytest.approx(1.0 / 2.0)  # |qd_7| = 1 against qd_max 2
+    assert m["tip_speed_max_m_s"] == pytest.approx(1 + 2 * 0.9985, abs=1e-9)  # last step's mean speed
     assert m["steps"] == 1000 and m["duration_s"] == pytest.approx(1.0)
 
 
 def test_receding_at_the_highest_risk_instant_has_no_ttc() -> None:
     s = series()
     s["closing"][:, 1] = 0.05  # never closing
-    m = compute_metrics(s, a_br=2.0, safety_distance=np.array([0.3, 0.3]), q_mid=np.zeros(7), dt=DT, tank_delta=0.01)
+    m = compute_metrics(s, a_br=2.0, safety_distance=np.array([0.3, 0.3]), q_mid=np.zeros(7), dt=DT, tank_delta=0.01, qd_max=np.full(7, 2.0))
     assert m["ttc_s"] is None
 
 

@@ -56,7 +56,12 @@ BASELINE_TOLERANCES: dict[str, tuple[float, float]] = {
     "main_task_deviation_rad": (2e-3, 0.0),
     "torque_saturation_ticks": (10.0, 0.02),
     "rate_limit_ticks": (10.0, 0.02),
+    "qd_limit_ratio_max": (0.02, 0.02),
+    "tip_speed_max_m_s": (0.01, 0.05),
 }
+
+#: Upper limits every episode must respect: |qd_i| <= qd_max,i, and the Panda's 1.7 m/s Cartesian limit.
+INVARIANT_LIMITS: dict[str, float] = {"qd_limit_ratio_max": 1.0, "tip_speed_max_m_s": 1.7}
 
 OPS: dict[str, Callable[[float, float], bool]] = {
     ">=": operator.ge, "<=": operator.le, ">": operator.gt, "<": operator.lt, "==": operator.eq, "!=": operator.ne,
@@ -202,10 +207,16 @@ def compare(p: Plan, metrics: dict[str, dict[str, Any]], baseline: dict[str, dic
         m = metrics.get(v, {})
         if "error" in m:
             rows.append(Row(p.name, v, "episode", "runs to its end", "failed", m["error"], False))
-        # Invariant of every scenario and variant: the energy tank never goes below delta (41).
+        # Invariants of every scenario and variant: the energy tank never goes below delta (41), and the
+        # arm stays within the Panda's joint speed limits and its Cartesian speed limit (a runaway that
+        # touches nothing would otherwise pass every other row).
         if "tank_min" in m and "tank_delta" in m:
             rows.append(Row(p.name, v, "tank_min", f">= delta {_fmt(m['tank_delta'])}", _fmt(m["tank_min"]),
                             _fmt(m["tank_min"] - m["tank_delta"]), m["tank_min"] >= m["tank_delta"]))
+        for metric, limit in INVARIANT_LIMITS.items():
+            if metric in m:
+                rows.append(Row(p.name, v, metric, f"<= {_fmt(limit)}", _fmt(m[metric]), _fmt(m[metric] - limit),
+                                m[metric] <= limit))
         for metric, cond in p.expect[v].items():
             got = m.get(metric, _MISSING)
             if got is _MISSING:

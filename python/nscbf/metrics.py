@@ -3,7 +3,7 @@
 
 Series (row i belongs to the tick at time t[i]; L links in the order of the model's capsules):
     t (N,)                 simulation time of the tick (s)
-    q (N, 7)               true joint positions (rad)
+    q (N, 7)               true joint positions (rad), qd (N, 7) velocities (rad/s)
     tip_position (N, 3)    true tip position (MuJoCo), tip_quat (N, 4) [w, x, y, z]
     ref_position (N, 3)    task reference, ref_quat (N, 4)
     surface (N, L)         signed distance between MuJoCo's head sphere and the capsule (mj_geomDistance), m
@@ -73,9 +73,11 @@ def compute_metrics(
     q_mid: F64,
     dt: float,
     tank_delta: float,
+    qd_max: F64,
 ) -> dict[str, Any]:
     """Metrics of one episode (without identity keys such as scenario/variant/wall_s, which the
-    runner adds). safety_distance: (L,) D_s,i = r_link,i + r_o; q_mid: (7,); tank_delta: the tank's floor."""
+    runner adds). safety_distance: (L,) D_s,i = r_link,i + r_o; q_mid: (7,); tank_delta: the tank's floor;
+    qd_max: (7,) the Panda's joint speed limits."""
     t = np.asarray(series["t"], dtype=float)
     n = t.size
     if n == 0:
@@ -85,6 +87,8 @@ def compute_metrics(
     pos_err = np.linalg.norm(series["tip_position"] - series["ref_position"], axis=1)
     rot_err = quat_angle(series["tip_quat"], series["ref_quat"])
     q_mid_dist = np.linalg.norm(series["q"] - q_mid, axis=1)
+    qd_ratio = np.abs(series["qd"]) / np.asarray(qd_max)[None, :]
+    tip_speed = np.linalg.norm(np.diff(series["tip_position"], axis=0), axis=1) / dt if n > 1 else np.zeros(1)
 
     centre, surface, closing = series["centre"], series["surface"], series["closing"]
     h = barrier(centre, np.asarray(safety_distance)[None, :], closing, a_br)
@@ -114,6 +118,8 @@ def compute_metrics(
         "q_mid_dist_max": float(q_mid_dist.max()),
         "q_mid_dist_mean": float(q_mid_dist.mean()),
         "q_mid_dist_final": float(q_mid_dist[-1]),
+        "qd_limit_ratio_max": float(qd_ratio.max()),
+        "tip_speed_max_m_s": float(tip_speed.max()),
         "h_min": float(h_min_t_series[i_h]),
         "h_min_t": float(t[i_h]),
         "h_min_link": link_h,

@@ -70,7 +70,7 @@ SERIES: dict[str, tuple[str, str]] = {
 BOOLEAN_SERIES = frozenset({"qp_active", "qp_infeasible", "torque_saturated", "rate_limited"})
 
 #: What `compute_metrics` reads (see nscbf.metrics).
-METRICS_SERIES = ("t", "q", "tip_position", "tip_quat", "ref_position", "ref_quat", "surface", "centre",
+METRICS_SERIES = ("t", "q", "qd", "tip_position", "tip_quat", "ref_position", "ref_quat", "surface", "centre",
                   "closing", "contacts", "ctrl_h_min", "qp_active", "qp_infeasible", "tank",
                   "torque_saturated", "rate_limited")
 
@@ -319,15 +319,15 @@ def series_for_metrics(rec: Recording) -> dict[str, np.ndarray]:
 
 
 def metrics_params(rec: Recording) -> dict[str, Any]:
-    """compute_metrics' keyword arguments (a_br, safety_distance, q_mid, dt, tank_delta), from the metadata record
+    """compute_metrics' keyword arguments (a_br, safety_distance, q_mid, dt, tank_delta, qd_max), from the metadata record
     METRICS_RECORD that the runner writes."""
     md = rec.metadata.get(METRICS_RECORD, {})
-    lacking = {"a_br", "safety_distance", "q_mid", "dt", "tank_delta"} - md.keys()
+    lacking = {"a_br", "safety_distance", "q_mid", "dt", "tank_delta", "qd_max"} - md.keys()
     if lacking:
         raise RecordingError(f"{rec.path}: metadata '{METRICS_RECORD}' lacks {', '.join(sorted(lacking))}")
     try:
         return {"a_br": float(md["a_br"]), "safety_distance": np.asarray(json.loads(md["safety_distance"]), float),
                 "q_mid": np.asarray(json.loads(md["q_mid"]), float), "dt": float(md["dt"]),
-                "tank_delta": float(md["tank_delta"])}
+                "tank_delta": float(md["tank_delta"]), "qd_max": np.asarray(json.loads(md["qd_max"]), float)}
     except (ValueError, TypeError) as e:
         raise RecordingError(f"{rec.path}: metadata {METRICS_RECORD}: {e}") from None

@@ -173,7 +173,8 @@ def metadata(sc: scn.Scenario, variant: str, links: list[str], controller: Any, 
         "metrics": {"a_br": repr(float(settings["safety"]["a_br"])),
                     "safety_distance": json.dumps(np.asarray(safety_distance).tolist()),
                     "q_mid": json.dumps(np.asarray(model.q_mid).tolist()), "dt": repr(sc.dt),
-                    "tank_delta": repr(float(settings["safety"]["tank"]["delta"]))},
+                    "tank_delta": repr(float(settings["safety"]["tank"]["delta"])),
+                    "qd_max": json.dumps(np.asarray(model.qd_max).tolist())},
         "scenario": {"file": str(sc.path), "name": sc.name, "seed": str(sc.seed), "toml": sc.text,
                      "duration_s": repr(sc.duration), "control_rate_hz": str(sc.control_rate_hz)},
         "run": {"variant": variant, "nscbf": nscbf.__version__, "mujoco": mujoco.__version__,
@@ -290,7 +291,7 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path, progress: b
     if done > 0:
         metrics.update(compute_metrics(series, a_br=a_br, safety_distance=safety_distance,
                                        q_mid=np.asarray(model.q_mid), dt=sc.dt,
-                                       tank_delta=tank_delta))
+                                       tank_delta=tank_delta, qd_max=np.asarray(model.qd_max)))
     else:
         metrics.update({"duration_s": 0.0, "steps": 0})
     metrics["wall_s"] = wall
