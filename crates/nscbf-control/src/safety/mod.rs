@@ -300,7 +300,9 @@ impl SafetyLayer {
         let w = input.v_n - alpha * z_dq;
         let tank = TankTick::new(self.tank, self.dk_prev, input.dq.norm_squared(), w, input.dt, d_n, s.tank.delta);
         let lo = [s.eps_k - k_n, s.eps_d - d_n];
-        let hi = [s.k_max - k_n, s.d_max - d_n];
+        // The damping the QP may apply is also bounded by the damper's discrete-time stability at this M_N.
+        let d_stable = (s.damping_step_limit * input.m_n / input.dt).max(s.eps_d);
+        let hi = [s.k_max - k_n, s.d_max.min(d_stable) - d_n];
         let box_radius = lo[0].abs().max(hi[0].abs()).hypot(lo[1].abs().max(hi[1].abs()));
 
         // QP rows: barrier rows (non-finite ones become unsatisfiable), then the tank row.
@@ -328,7 +330,7 @@ impl SafetyLayer {
         let mut slack = 0.0;
         // Safety shutdown of the null-space motion: spring off; the damper stays at least nominal and keeps
         // any increase the QP applied last tick (braking harder never drains the tank).
-        let shutdown = [-k_n, if self.dd_prev.is_finite() { self.dd_prev.max(0.0) } else { 0.0 }];
+        let shutdown = [-k_n, if self.dd_prev.is_finite() { self.dd_prev.max(0.0).min(hi[1].max(lo[1])) } else { 0.0 }];
         let mut z = [0.0; 2];
         if input.apply_qp {
             let sol = self.qp.solve(&self.qp_rows, lo, hi);

@@ -89,6 +89,10 @@ pub struct SafetySettings {
     pub k_max: f64,
     /// Upper bound on d_n + dd_n (Nms/rad), > eps_d; also keeps the QP bounded.
     pub d_max: f64,
+    /// Discrete-time stability of the null-space damper: (d_n + dd_n) dt / M_N <= this, per tick, > 0.
+    /// The damper acts on v_N through M_N v_N' = -d v_N, explicit at 1 kHz with one tick of delay; above
+    /// ~1 it rings and grows (seen at M_N = 0.02 kg m^2 with d = 190). Bounds the QP and the fallback.
+    pub damping_step_limit: f64,
     /// beta of W_z = diag(1, beta) (28): cost 1/2 (dk^2 + beta^2 dd^2), > 0.
     pub beta: f64,
     /// `"shutdown"` (default) or `"slack"`.
@@ -119,6 +123,7 @@ impl Default for SafetySettings {
             eps_d: 0.1,
             k_max: 1000.0,
             d_max: 200.0,
+            damping_step_limit: 0.5,
             beta: 1.0,
             infeasible: InfeasiblePolicy::Shutdown,
             slack_weight: 100.0,
@@ -183,6 +188,7 @@ impl SafetySettings {
         if !(self.d_max > self.eps_d) {
             return Err(SettingsError::new("d_max", format!("must be > eps_d = {}, got {}", self.eps_d, self.d_max)));
         }
+        positive("damping_step_limit", self.damping_step_limit)?;
         positive("beta", self.beta)?;
         positive("slack_weight", self.slack_weight)?;
         self.solver.validate()
