@@ -125,8 +125,8 @@ def test_join_boxes_main_task_is_not_perturbed(join_boxes) -> None:
     for v in ("ns_qp", "no_ns"):
         m = join_boxes[v].metrics
         print(f"\n{v} vs no_qp: {m['main_task_deviation_m']*1e3:.3f} mm, {m['main_task_deviation_rad']:.2e} rad")
-    # issue 3's target; measured 0.95 mm and 2.1e-3 rad (the nominal controller's own task/null-space
-    # coupling during the swing is of the same size: no_ns differs from no_qp by 1.0 mm)
+    # issue 3's target; measured 0.82 mm and 1.8e-3 rad (the nominal controller's own task/null-space
+    # coupling during the swing is of the same size: no_ns differs from no_qp by 0.96 mm)
     assert join_boxes["ns_qp"].metrics["main_task_deviation_m"] <= 1e-3
     assert join_boxes["ns_qp"].metrics["main_task_deviation_rad"] <= 0.01
 
