@@ -19,7 +19,7 @@ $(VENV)/.deps: requirements.txt
 
 # Rebuilt whenever any Rust source changed (cargo decides what is stale).
 build: $(VENV)/.deps
-	$(VENV)/bin/maturin develop --release --quiet
+	$(VENV)/bin/maturin develop --release --locked --quiet
 
 run: setup
 	$(VENV)/bin/nscbf run $(SCENARIO) --out $(OUT)
@@ -28,7 +28,7 @@ run: setup
 test: setup test-rs test-py check
 
 test-rs:
-	cargo test --workspace --release
+	cargo test --workspace --release --locked
 
 test-py: setup
 	$(PY) -m pytest -q
