@@ -140,18 +140,16 @@ def test_join_boxes_tank_stays_above_delta(join_boxes) -> None:
     assert res.metrics["tank_min"] >= delta
 
 
-def test_applied_damping_respects_the_discrete_time_stability_cap(tmp_path) -> None:
-    """stress_near_base starting while the null space still swings (M_N down to ~0.02 kg m^2): the QP and
-    the fallback may not apply more null-space damping than damping_step_limit * M_N / dt (above ~1 the
-    explicit 1 kHz damper rang and diverged to 11.8 rad/s before the cap), and the arm stays within the
-    Panda's joint speed limits."""
+def test_fast_null_space_at_small_inertia_stays_stable(tmp_path) -> None:
+    """stress_near_base starting while the null space still swings (M_N down to ~0.02 kg m^2), with the
+    Panda's 1000 Nm/s rate limit. Two bounds keep it stable (docs/safety.md): the applied damping stays
+    below damping_step_limit * M_N / dt (without it the QP's d = 195 gave d dt / M_N = 11 and 11.8 rad/s),
+    and z changes only as fast as the rate-limited torques can follow (without it the one-tick shutdown
+    rang up to |qd| = 19 qd_max). Measured: |qd| <= 0.47 qd_max, no torque saturation."""
     text = (REPO / "scenarios" / "stress_near_base.toml").read_text()
     text = text.replace('"../models/panda.urdf"', f'"{URDF}"')
     lines = [("q0 = [1.3583, 0.1873, -1.4033, -2.0957, 0.2165, 2.1167, 0.6296]" if ln.startswith("q0 =") else ln)
              for ln in text.splitlines()]
-    # with the 1000 Nm/s rate limit the shutdown fallback still rings here (docs/safety.md, open points);
-    # this test isolates the damping cap
-    lines = [ln + "\ntorque_rate_limit = 1e6" if ln.startswith("nullspace_damping") else ln for ln in lines]
     path = tmp_path / "near_base_swinging.toml"
     path.write_text("\n".join(lines) + "\n")
     sc = scn.load(path)
@@ -165,7 +163,8 @@ def test_applied_damping_respects_the_discrete_time_stability_cap(tmp_path) -> N
     rec = read_recording(res.mcap_path)
     d_applied, m_n = rec["/safety"]["d_applied"], rec["/controller"]["m_n"]
     n = min(len(d_applied), len(m_n))
-    assert np.min(m_n[:n]) < 0.03  # the case the cap is for
+    assert np.min(m_n[:n]) < 0.03  # the case the bounds are for
     assert np.all(d_applied[:n] * sc.dt / m_n[:n] <= limit + 1e-9)
     assert res.metrics["qp_infeasible_ticks"] > 0  # the fallback is exercised too
     assert res.metrics["qd_limit_ratio_max"] < 1.0
+    assert res.metrics["torque_saturation_ticks"] == 0

@@ -54,6 +54,7 @@ fn bench(c: &mut Criterion) {
             dt: 1e-3,
             t: 0.0,
             apply_qp: true,
+            torque_step: 1.0,
         };
         layer.filter(&input);
         let t = layer.telemetry();

@@ -196,6 +196,7 @@ impl Controller {
             dt: self.dt,
             t,
             apply_qp,
+            torque_step: settings.torque_rate_limit() * self.dt,
         });
         // The variation only exists for ns_qp; for the other variants the layer only observes.
         let [dk_n, dd_n] = if apply_qp { decision.z } else { [0.0, 0.0] };

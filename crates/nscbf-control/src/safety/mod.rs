@@ -68,6 +68,8 @@ pub struct SafetyInput<'a> {
     pub t: f64,
     /// false for the `no_qp` / `no_ns` variants: barriers are evaluated and recorded but z = 0.
     pub apply_qp: bool,
+    /// The largest change of a joint torque from one tick to the next (Nm): torque rate limit times dt.
+    pub torque_step: f64,
 }
 
 /// What the safety layer decided: the stiffness/damping variation to apply this tick.
@@ -278,6 +280,15 @@ impl SafetyLayer {
         dropped
     }
 
+    /// The largest per-tick change of dk_n and dd_n whose torque change N^T [Z dq, -v_N] dz stays within
+    /// `z_rate_share` of the per-tick torque budget on every joint.
+    fn z_step(&self, input: &SafetyInput<'_>, z_dq: f64) -> [f64; 2] {
+        let budget = self.settings.z_rate_share * input.torque_step;
+        let nt = input.n_t.amax();
+        let per = |lever: f64| if nt * lever > 1e-12 { budget / (nt * lever) } else { f64::INFINITY };
+        [per(z_dq.abs()), per(input.v_n.abs())]
+    }
+
     /// One tick: rows, alpha, tank row, QP (45), fallback, tank update. Always returns a finite z that
     /// keeps the tank at or above delta.
     pub fn filter(&mut self, input: &SafetyInput<'_>) -> SafetyDecision {
@@ -299,10 +310,24 @@ impl SafetyLayer {
         let alpha = alpha::alpha(s.alpha_fraction, k_in, d_in, input.m_n, input.z.norm_squared(), s.k_c, z_dq.abs());
         let w = input.v_n - alpha * z_dq;
         let tank = TankTick::new(self.tank, self.dk_prev, input.dq.norm_squared(), w, input.dt, d_n, s.tank.delta);
-        let lo = [s.eps_k - k_n, s.eps_d - d_n];
+        let lo_static = [s.eps_k - k_n, s.eps_d - d_n];
         // The damping the QP may apply is also bounded by the damper's discrete-time stability at this M_N.
         let d_stable = (s.damping_step_limit * input.m_n / input.dt).max(s.eps_d);
-        let hi = [s.k_max - k_n, s.d_max.min(d_stable) - d_n];
+        let hi_static = [s.k_max - k_n, s.d_max.min(d_stable) - d_n];
+        // ... and z may move from last tick's only as fast as the rate-limited torques can follow.
+        let prev = [finite_or_zero(self.dk_prev), finite_or_zero(self.dd_prev)];
+        let step = self.z_step(input, z_dq);
+        let (mut lo, mut hi) = ([0.0; 2], [0.0; 2]);
+        for i in 0..2 {
+            lo[i] = lo_static[i].max(prev[i] - step[i]);
+            hi[i] = hi_static[i].min(prev[i] + step[i]);
+            if lo[i] > hi[i] {
+                // last tick's z is farther outside this tick's static box than one step (M_N changed):
+                // positivity and stability come first, so go to the box's nearest point
+                let edge = prev[i].clamp(lo_static[i], hi_static[i].max(lo_static[i]));
+                (lo[i], hi[i]) = (edge, edge);
+            }
+        }
         let box_radius = lo[0].abs().max(hi[0].abs()).hypot(lo[1].abs().max(hi[1].abs()));
 
         // QP rows: barrier rows (non-finite ones become unsatisfiable), then the tank row.
@@ -330,7 +355,12 @@ impl SafetyLayer {
         let mut slack = 0.0;
         // Safety shutdown of the null-space motion: spring off; the damper stays at least nominal and keeps
         // any increase the QP applied last tick (braking harder never drains the tank).
-        let shutdown = [-k_n, if self.dd_prev.is_finite() { self.dd_prev.max(0.0).min(hi[1].max(lo[1])) } else { 0.0 }];
+        // Reached at the rate the torques can follow (z_rate_share), like every other change of z.
+        let dd_keep = prev[1].max(0.0).min(hi_static[1].max(lo_static[1]));
+        let shutdown = [
+            (-k_n).max(prev[0] - step[0]),
+            dd_keep.clamp(prev[1] - step[1], prev[1] + step[1]),
+        ];
         let mut z = [0.0; 2];
         if input.apply_qp {
             let sol = self.qp.solve(&self.qp_rows, lo, hi);
@@ -424,5 +454,13 @@ impl SafetyLayer {
         t.slack = slack;
         self.telemetry = t;
         SafetyDecision { z }
+    }
+}
+
+fn finite_or_zero(x: f64) -> f64 {
+    if x.is_finite() {
+        x
+    } else {
+        0.0
     }
 }

@@ -93,6 +93,11 @@ pub struct SafetySettings {
     /// The damper acts on v_N through M_N v_N' = -d v_N, explicit at 1 kHz with one tick of delay; above
     /// ~1 it rings and grows (seen at M_N = 0.02 kg m^2 with d = 190). Bounds the QP and the fallback.
     pub damping_step_limit: f64,
+    /// Share of the per-tick torque budget (torque rate limit x dt) that the change of z from one tick to
+    /// the next may use, > 0: |N^T_i Z dq| |dk_n - dk_n,prev| and |N^T_i v_N| |dd_n - dd_n,prev| each stay
+    /// within it, in the QP and in the fallback, so the rate-limited actuators can follow the variation.
+    /// Large values switch it off (the paper's instantaneous variation and shutdown).
+    pub z_rate_share: f64,
     /// beta of W_z = diag(1, beta) (28): cost 1/2 (dk^2 + beta^2 dd^2), > 0.
     pub beta: f64,
     /// `"shutdown"` (default) or `"slack"`.
@@ -124,6 +129,7 @@ impl Default for SafetySettings {
             k_max: 1000.0,
             d_max: 200.0,
             damping_step_limit: 0.5,
+            z_rate_share: 0.5,
             beta: 1.0,
             infeasible: InfeasiblePolicy::Shutdown,
             slack_weight: 100.0,
@@ -189,6 +195,7 @@ impl SafetySettings {
             return Err(SettingsError::new("d_max", format!("must be > eps_d = {}, got {}", self.eps_d, self.d_max)));
         }
         positive("damping_step_limit", self.damping_step_limit)?;
+        positive("z_rate_share", self.z_rate_share)?;
         positive("beta", self.beta)?;
         positive("slack_weight", self.slack_weight)?;
         self.solver.validate()

@@ -91,6 +91,7 @@ fn input<'a>(model: &'a RobotModel, s: &'a State, obstacles: &'a [Obstacle], k_n
         dt: 1e-3,
         t: 0.0,
         apply_qp: apply,
+        torque_step: 1.0,
     }
 }
 
