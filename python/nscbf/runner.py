@@ -308,6 +308,9 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path, progress: b
 def write_json_atomic(path: Path, value: Any) -> None:
     """Writes JSON to a temporary file beside `path`, then renames it over `path`."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.fchmod(fd, 0o666 & ~umask)  # mkstemp makes it 0600; the result is an ordinary file
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             json.dump(json_ready(value), f, indent=2, allow_nan=False)
