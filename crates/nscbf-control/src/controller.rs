@@ -1,5 +1,5 @@
 //! The control tick (docs/architecture.md): model update -> Z, N, v_N, M_N -> q_D (16) -> tau_task (14),
-//! tau_ns (15) -> u_nom -> safety layer z = [dk_n, dd_n] -> tau = u_nom + N^T [Z dq, -v_N] z + G -> limits.
+//! tau_ns (15) (+ the optional Coriolis decoupling, folded into tau_task) -> u_nom -> safety layer z = [dk_n, dd_n] -> tau = u_nom + N^T [Z dq, -v_N] z + G -> limits.
 
 use std::sync::Arc;
 
@@ -7,7 +7,7 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3, Vector6};
 use nscbf_model::{Mat7, RobotData, RobotModel, Vec7};
 
 use crate::error::ControlError;
-use crate::impedance::{nullspace_torque, pose_error, task_torque};
+use crate::impedance::{decoupling_torque, nullspace_torque, pose_error, task_torque};
 use crate::limits::TorqueLimiter;
 use crate::nullspace::{null_space, NullSpace, NullSpaceTracker};
 use crate::q_desired::{solve_q_desired, QDesiredSolution};
@@ -171,7 +171,11 @@ impl Controller {
             r.angular_velocity.y,
             r.angular_velocity.z,
         );
-        let tau_task = task_torque(&data.jacobian, &error, &twist, &ref_twist, settings.cartesian_stiffness(), settings.cartesian_damping());
+        let mut tau_task = task_torque(&data.jacobian, &error, &twist, &ref_twist, settings.cartesian_stiffness(), settings.cartesian_damping());
+        if settings.coriolis_decoupling() {
+            // solver_data is free again once q_D is solved.
+            tau_task += decoupling_torque(&self.model, &mut self.solver_data, data, &mass_inv, &ns, q, qd);
+        }
         let (k_n, d_n) = (settings.nullspace_stiffness(), settings.nullspace_damping());
         let with_ns = settings.variant() != Variant::NoNs;
         let tau_ns = if with_ns { nullspace_torque(&ns.n_t, z_dq, v_n, k_n, d_n) } else { Vec7::zeros() };
@@ -566,6 +570,31 @@ mod tests {
             last.q_mid_dist,
             worst_tip * 1e3
         );
+    }
+
+    #[test]
+    fn coriolis_decoupling_keeps_the_tip_still_during_the_null_space_swing() {
+        // The swing of null_space_motion_approaches_q_mid_while_the_tip_holds from rest at a fixed reference.
+        // The rate limiter is lifted: from G(q0) it clips the step of the null-space spring joint by joint,
+        // which is no null-space torque and alone moves the tip ~0.4 mm in the first ticks (with the default
+        // 1000 Nm/s: 0.62 mm off, 0.49 mm on). Without it the tip moves through the C cross terms and the
+        // 1 kHz Euler steps only. Measured: 0.281 mm off, 0.030 mm on (9.5x).
+        let q0 = Vec7::from_column_slice(&[0.6, -0.5, -0.7, -2.0, 0.5, 2.4, 0.3]);
+        let mut worst = [0.0; 2];
+        for (i, on) in [false, true].into_iter().enumerate() {
+            let settings = ControllerSettings::builder().variant(Variant::NoQp).coriolis_decoupling(on).torque_rate_limit(1e9)
+                .build().unwrap();
+            let mut c = Controller::new(panda(), settings, 1e-3).unwrap();
+            let mut data = RobotData::new(c.model());
+            c.model().update_kinematics(&mut data, &q0);
+            let log = simulate(&mut c, q0, TaskReference::fixed(&data.tip_pose), 3.0);
+            worst[i] = log.iter().map(|n| n.task_error_norm_m).fold(0.0, f64::max);
+            // The swing itself still happens: |q - q_mid| falls by more than 0.2 rad either way.
+            let (first, last) = (log.first().unwrap(), log.last().unwrap());
+            assert!(first.q_mid_dist - last.q_mid_dist > 0.2, "on = {on}: {} -> {}", first.q_mid_dist, last.q_mid_dist);
+        }
+        eprintln!("tip error during the swing: {:.4} mm without, {:.4} mm with decoupling", worst[0] * 1e3, worst[1] * 1e3);
+        assert!(worst[0] > 3.0 * worst[1], "tip error {} m without, {} m with decoupling", worst[0], worst[1]);
     }
 
     #[test]

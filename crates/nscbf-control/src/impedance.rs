@@ -1,7 +1,17 @@
-//! The two impedance laws of Sec. III: Cartesian (14) and null-space (15).
+//! The two impedance laws of Sec. III: Cartesian (14) and null-space (15), and the optional compensation
+//! of their Coriolis cross terms (the remark after (10)).
 
 use nalgebra::{Isometry3, Vector6};
-use nscbf_model::{Mat6x7, Vec7};
+use nscbf_model::{Mat6x7, Mat7, RobotData, RobotModel, Vec7};
+
+use crate::nullspace::NullSpace;
+
+/// Joint-space length (rad) of the central difference of J along qd in [`decoupling_torque`]: near
+/// eps^(1/3), where truncation (~h^2 |d^3 J|) and rounding (~1e-16 |J| / h) errors are both ~1e-11 of J_dot.
+const JDOT_STEP: f64 = 5e-6;
+
+/// Below this joint speed (rad/s) the compensation, quadratic in qd, is < 1e-18 Nm and is skipped.
+const MIN_SPEED: f64 = 1e-9;
 
 /// Pose error dxi = [p_D - p; log(R_D R^T)]: position (m) and rotation vector (rad), both in the world
 /// frame like J's rows. The rotation vector is the shortest one (angle in [0, pi]).
@@ -34,14 +44,61 @@ pub fn nullspace_torque(n_t: &Vec7, z_dq: f64, v_n: f64, k: f64, d: f64) -> Vec7
     n_t * (k * z_dq - d * v_n)
 }
 
+/// Power-conserving compensation of the task/null-space cross terms of the Coriolis matrix (Ott et al.,
+/// null-space compliance with W = M), so that the closed loop decouples as in (9)-(10).
+///
+/// With x = [xi_dot; v_N] = J_ext qd, J_ext = [J; N] and J_ext^-1 = [J_M^+, Z^T] (J_M^+ = M^-1 J^T Lambda,
+/// Lambda = (J M^-1 J^T)^-1), the dynamics are Lambda_ext x_dot + mu x = J_ext^-T tau with Lambda_ext =
+/// diag(Lambda, M_N) and mu = J_ext^-T (C - M J_ext^-1 J_ext_dot) J_ext^-1. Its cross block from v_N to the
+/// task is mu_xiN = J_M^+T (C - M J_ext^-1 J_ext_dot) Z^T = Lambda (J M^-1 C Z^T - J_dot Z^T) (the N_dot
+/// term drops because J_M^+T M Z^T = 0). Mdot - 2C skew (C in Christoffel form) and Lambda_ext block-diagonal
+/// give mu_Nxi = -mu_xiN^T, so the torque cancelling both cross blocks is
+///
+///   tau_c = J^T mu_xiN v_N - N^T (mu_xiN . xi_dot),  with qd . tau_c = 0 exactly.
+///
+/// J_dot Z^T is a central difference of J along qd, (J(q + h u) - J(q - h u)) Z^T |qd| / 2h with u = qd/|qd|
+/// (relative error ~1e-10, see [`JDOT_STEP`]); `scratch` receives those kinematics. Zero when qd ~ 0, when
+/// J has lost rank (Lambda undefined) or if anything is not finite. `mass_inv` is M^-1 at `data`'s q.
+pub fn decoupling_torque(
+    model: &RobotModel,
+    scratch: &mut RobotData,
+    data: &RobotData,
+    mass_inv: &Mat7,
+    ns: &NullSpace,
+    q: &Vec7,
+    qd: &Vec7,
+) -> Vec7 {
+    let speed = qd.norm();
+    if !(speed > MIN_SPEED && speed.is_finite()) || ns.rank_deficient {
+        return Vec7::zeros();
+    }
+    let step = qd * (JDOT_STEP / speed);
+    model.update_kinematics(scratch, &(q + step));
+    let j_plus = scratch.jacobian;
+    model.update_kinematics(scratch, &(q - step));
+    let jdot_z = (j_plus - scratch.jacobian) * ns.z * (speed / (2.0 * JDOT_STEP));
+    let j = &data.jacobian;
+    let j_minv = j * mass_inv;
+    let Some(chol) = (j_minv * j.transpose()).cholesky() else {
+        return Vec7::zeros();
+    };
+    let mu_xi_n: Vector6<f64> = chol.solve(&(j_minv * (data.coriolis * ns.z) - jdot_z));
+    let tau = j.transpose() * mu_xi_n * ns.velocity(qd) - ns.n_t * mu_xi_n.dot(&(j * qd));
+    if tau.iter().all(|x| x.is_finite()) {
+        tau
+    } else {
+        Vec7::zeros()
+    }
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use crate::controller::test_support::{panda, random_q};
-    use crate::nullspace::null_space;
+    use crate::nullspace::{null_space, NullSpaceTracker};
     use nalgebra::{Translation3, UnitQuaternion, Vector3};
-    use nscbf_model::{RobotData, RobotModel};
+    use nscbf_model::{Mat7, RobotData, RobotModel};
     use rand::{rngs::StdRng, Rng, SeedableRng};
 
     #[test]
@@ -116,5 +173,70 @@ mod tests {
             // Power of the null-space damper: qd . N^T (-d v_N) = -d v_N^2.
             assert!((qd.dot(&tau) + 2.0 * v_n * v_n).abs() < 1e-9);
         }
+    }
+
+    /// J_ext^-1 = [J; N]^-1 at q, with Z's sign aligned to `tracker`'s.
+    fn extended_jacobian_inverse(model: &RobotModel, data: &mut RobotData, tracker: &NullSpaceTracker, q: &Vec7) -> Mat7 {
+        model.update(data, q, &Vec7::zeros());
+        let ns = tracker.update(&data.jacobian, &data.mass).unwrap();
+        let mut j_ext = Mat7::zeros();
+        j_ext.fixed_rows_mut::<6>(0).copy_from(&data.jacobian);
+        j_ext.set_row(6, &ns.n_t.transpose());
+        j_ext.try_inverse().unwrap()
+    }
+
+    /// Oracle: the full mu = J_ext^-T (C J_ext^-1 + M d/dt(J_ext^-1)) with d/dt(J_ext^-1) a central difference
+    /// of the inverted 7x7 matrix along qd (M, J and N all varying), blocks read off directly. Checks that its
+    /// cross blocks are skew (mu_Nxi = -mu_xiN^T, the property the implementation relies on), that
+    /// decoupling_torque equals J_ext^T [mu_xiN v_N; mu_Nxi xi_dot], and that it does no work.
+    #[test]
+    fn decoupling_cancels_the_cross_blocks_of_mu_and_conserves_power() {
+        let model = panda();
+        let (mut data, mut scratch, mut fd) = (RobotData::new(&model), RobotData::new(&model), RobotData::new(&model));
+        let mut rng = StdRng::seed_from_u64(7);
+        let (mut worst_skew, mut worst_tau, mut worst_power, mut smallest_cross) = (0.0f64, 0.0f64, 0.0f64, Vec::new());
+        for _ in 0..200 {
+            let q = random_q(&model, &mut rng);
+            let qd = Vec7::from_fn(|_, _| rng.random_range(-1.0..1.0));
+            model.update(&mut data, &q, &qd);
+            let ns = null_space(&data.jacobian, &data.mass).unwrap();
+            if ns.manipulability < 1e-2 {
+                continue; // J_ext^-1 ~ 1 / manipulability: the finite difference loses digits there
+            }
+            let mut tracker = NullSpaceTracker::default();
+            tracker.commit(&ns);
+            let h = 1e-6;
+            let inv = extended_jacobian_inverse(&model, &mut fd, &tracker, &q);
+            let inv_dot = (extended_jacobian_inverse(&model, &mut fd, &tracker, &(q + qd * h))
+                - extended_jacobian_inverse(&model, &mut fd, &tracker, &(q - qd * h)))
+                / (2.0 * h);
+            let mu = inv.transpose() * (data.coriolis * inv + data.mass * inv_dot);
+            let mu_xi_n: Vector6<f64> = mu.fixed_view::<6, 1>(0, 6).into_owned();
+            let mu_n_xi: Vector6<f64> = mu.fixed_view::<1, 6>(6, 0).transpose();
+            worst_skew = worst_skew.max((mu_xi_n + mu_n_xi).norm() / mu.norm());
+            smallest_cross.push(mu_xi_n.norm() / mu.norm());
+
+            let twist = data.jacobian * qd;
+            let v_n = ns.velocity(&qd);
+            let expected = data.jacobian.transpose() * mu_xi_n * v_n + ns.n_t * mu_n_xi.dot(&twist);
+            let m_inv = data.mass.cholesky().unwrap().inverse();
+            let tau = decoupling_torque(&model, &mut scratch, &data, &m_inv, &ns, &q, &qd);
+            worst_tau = worst_tau.max((tau - expected).norm() / expected.norm());
+            worst_power = worst_power.max(qd.dot(&tau).abs() / (qd.norm() * tau.norm()));
+        }
+        eprintln!("decoupling: skew {worst_skew:.1e}, tau_c error {worst_tau:.1e}, power {worst_power:.1e}");
+        // The cross blocks are not negligible in mu (median 3 % of its norm), else the comparison says little.
+        smallest_cross.sort_by(f64::total_cmp);
+        let median_cross = smallest_cross[smallest_cross.len() / 2];
+        assert!(smallest_cross.len() > 150 && median_cross > 0.01, "median |mu_xiN| / |mu| {median_cross}");
+        assert!(worst_skew < 1e-7, "|mu_xiN + mu_Nxi^T| / |mu| up to {worst_skew}");
+        assert!(worst_tau < 1e-6, "tau_c vs the oracle: relative error up to {worst_tau}");
+        assert!(worst_power < 1e-12, "qd . tau_c / (|qd| |tau_c|) up to {worst_power}");
+        // At rest there is nothing to compensate, and nothing is NaN.
+        let q = random_q(&model, &mut rng);
+        model.update(&mut data, &q, &Vec7::zeros());
+        let ns = null_space(&data.jacobian, &data.mass).unwrap();
+        let m_inv = data.mass.cholesky().unwrap().inverse();
+        assert_eq!(decoupling_torque(&model, &mut scratch, &data, &m_inv, &ns, &q, &Vec7::zeros()), Vec7::zeros());
     }
 }

@@ -87,6 +87,7 @@ pub struct ControllerSettings {
     torque_limit_scale: f64,
     torque_rate_limit: f64,
     max_obstacles: usize,
+    coriolis_decoupling: bool,
     safety: SafetySettings,
 }
 
@@ -106,6 +107,7 @@ impl Default for ControllerSettings {
             torque_limit_scale: 1.0,
             torque_rate_limit: 1000.0,
             max_obstacles: 32,
+            coriolis_decoupling: false,
             safety: SafetySettings::default(),
         }
     }
@@ -212,6 +214,11 @@ impl ControllerSettings {
     pub fn max_obstacles(&self) -> usize {
         self.max_obstacles
     }
+    /// Whether the nominal controller adds the power-conserving compensation of the task/null-space
+    /// Coriolis cross terms ([`crate::impedance::decoupling_torque`]).
+    pub fn coriolis_decoupling(&self) -> bool {
+        self.coriolis_decoupling
+    }
     /// The safety layer's settings (`[controller.safety]`).
     pub fn safety(&self) -> &SafetySettings {
         &self.safety
@@ -296,6 +303,13 @@ impl ControllerSettingsBuilder {
         self.inner.max_obstacles = n;
         self
     }
+    /// Default false, so that runs without the key keep the paper's nominal law (14) + (15) exactly.
+    /// True adds the compensation of the task/null-space cross terms of C (Ott et al.'s decoupling, the
+    /// remark after the paper's (10)); it conserves power, so it neither adds nor removes energy.
+    pub fn coriolis_decoupling(mut self, on: bool) -> Self {
+        self.inner.coriolis_decoupling = on;
+        self
+    }
     /// Default: the safety layer's defaults.
     pub fn safety(mut self, s: SafetySettings) -> Self {
         self.inner.safety = s;
@@ -341,6 +355,10 @@ mod tests {
         assert_eq!(s.q_desired().max_iterations, 5);
         assert_eq!(s.q_desired().tolerance, 1e-10);
         assert_eq!(s.cartesian_damping(), &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+        assert!(!s.coriolis_decoupling());
+        assert!(ControllerSettings::from_json(r#"{"coriolis_decoupling": true}"#).unwrap().coriolis_decoupling());
+        assert!(ControllerSettings::builder().coriolis_decoupling(true).build().unwrap().coriolis_decoupling());
+        assert_eq!(err(r#"{"coriolis_decoupling": 1}"#).key, "coriolis_decoupling");
     }
 
     #[test]

@@ -95,7 +95,7 @@ pub const NOMINAL_TELEMETRY_SCHEMA: &str = r##"{
   "properties": {
     "t": {"type": "number", "description": "simulation time (s)"},
     "tau": {"$ref": "#/$defs/joint", "description": "commanded torque incl. gravity, after limits (Nm)"},
-    "tau_task": {"$ref": "#/$defs/joint", "description": "Cartesian impedance torque (14) (Nm)"},
+    "tau_task": {"$ref": "#/$defs/joint", "description": "Cartesian impedance torque (14), plus the Coriolis cross-term compensation when coriolis_decoupling is on (Nm)"},
     "tau_ns": {"$ref": "#/$defs/joint", "description": "nominal null-space torque (15) (Nm)"},
     "tau_qp": {"$ref": "#/$defs/joint", "description": "safety layer torque N^T [Z dq, -v_N] z (Nm)"},
     "tau_gravity": {"$ref": "#/$defs/joint", "description": "gravity compensation G(q) (Nm)"},

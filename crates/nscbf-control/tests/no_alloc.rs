@@ -117,4 +117,14 @@ fn step_allocates_nothing_of_its_own() {
     let (allocations, solved) = lp.run(1000);
     assert_eq!(solved, 0);
     assert_eq!(allocations, 0, "{allocations} heap allocations in 1000 ticks without a solve");
+
+    // The same with the optional Coriolis decoupling (its finite difference of J reuses a workspace).
+    let settings = ControllerSettings::builder().coriolis_decoupling(true).build().expect("valid settings");
+    lp.controller = Controller::new(lp.model.clone(), settings, 1e-3).expect("valid controller");
+    (lp.q, lp.qd) = (q, Vec7::zeros());
+    lp.controller.reset(&q).expect("reset at a regular configuration");
+    lp.run(50);
+    let (allocations, solved) = lp.run(1000);
+    assert_eq!(solved, 0);
+    assert_eq!(allocations, 0, "{allocations} heap allocations in 1000 ticks with coriolis_decoupling");
 }
