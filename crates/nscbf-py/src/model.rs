@@ -33,14 +33,17 @@ impl PyRobotModel {
         q: &Vec7,
         qd: Option<&Vec7>,
         f: impl FnOnce(&RobotModel, &RobotData) -> T,
-    ) -> T {
-        // A poisoned lock only means an earlier call panicked mid-update; the next update overwrites all.
-        let mut data = self.scratch.lock().unwrap_or_else(|e| e.into_inner());
-        match qd {
-            Some(qd) => self.model.update(&mut data, q, qd),
-            None => self.model.update_kinematics(&mut data, q),
-        }
-        f(&self.model, &data)
+    ) -> PyResult<T> {
+        // The core does not panic; `guard` is the backstop so that none could reach Python.
+        guard(|| {
+            // A poisoned lock only means an earlier call panicked mid-update; the next update overwrites all.
+            let mut data = self.scratch.lock().unwrap_or_else(|e| e.into_inner());
+            match qd {
+                Some(qd) => self.model.update(&mut data, q, qd),
+                None => self.model.update_kinematics(&mut data, q),
+            }
+            Ok(f(&self.model, &data))
+        })
     }
 
     /// Index of a frame by name, or a ValueError listing the valid names.
@@ -145,7 +148,7 @@ impl PyRobotModel {
         let q = vector::<7>("q", &q)?;
         Ok(to_py_matrix(
             py,
-            &self.with_data(&q, None, |_, d| isometry_to_matrix(&d.tip_pose)),
+            &self.with_data(&q, None, |_, d| isometry_to_matrix(&d.tip_pose))?,
         ))
     }
 
@@ -159,7 +162,7 @@ impl PyRobotModel {
         let (q, f) = (vector::<7>("q", &q)?, self.frame(frame)?);
         let pose = self.with_data(&q, None, |_, d| {
             d.frame_poses.get(f).map(isometry_to_matrix)
-        });
+        })?;
         Ok(to_py_matrix(py, &pose.unwrap_or_default()))
     }
 
@@ -172,7 +175,7 @@ impl PyRobotModel {
         let q = vector::<7>("q", &q)?;
         let poses: Vec<_> = self.with_data(&q, None, |_, d| {
             d.frame_poses.iter().map(isometry_to_matrix).collect()
-        });
+        })?;
         let arr = numpy::ndarray::Array3::from_shape_fn((poses.len(), 4, 4), |(k, r, c)| {
             poses.get(k).map_or(0.0, |m| m[(r, c)])
         });
@@ -188,7 +191,7 @@ impl PyRobotModel {
         let q = vector::<7>("q", &q)?;
         Ok(to_py_matrix(
             py,
-            &self.with_data(&q, None, |_, d| d.jacobian),
+            &self.with_data(&q, None, |_, d| d.jacobian)?,
         ))
     }
 
@@ -201,7 +204,7 @@ impl PyRobotModel {
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let (q, f) = (vector::<7>("q", &q)?, self.frame(frame)?);
         let mut out = Mat6x7::zeros();
-        self.with_data(&q, None, |m, d| m.frame_jacobian(d, f, &mut out));
+        self.with_data(&q, None, |m, d| m.frame_jacobian(d, f, &mut out))?;
         Ok(to_py_matrix(py, &out))
     }
 
@@ -219,7 +222,7 @@ impl PyRobotModel {
             vector3("point", &point)?,
         );
         let mut out = Mat3x7::zeros();
-        self.with_data(&q, None, |m, d| m.point_jacobian(d, f, &p, &mut out));
+        self.with_data(&q, None, |m, d| m.point_jacobian(d, f, &p, &mut out))?;
         Ok(to_py_matrix(py, &out))
     }
 
@@ -233,7 +236,7 @@ impl PyRobotModel {
         let (q, qd) = (vector::<7>("q", &q)?, vector::<7>("qd", &qd)?);
         Ok(to_py_vector(
             py,
-            &self.with_data(&q, Some(&qd), |_, d| d.jdot_qd),
+            &self.with_data(&q, Some(&qd), |_, d| d.jdot_qd)?,
         ))
     }
 
@@ -250,7 +253,7 @@ impl PyRobotModel {
         let (f, p): (usize, Vector3<f64>) = (self.frame(frame)?, vector3("point", &point)?);
         Ok(to_py_vector(
             py,
-            &self.with_data(&q, Some(&qd), |m, d| m.point_jdot_qd(d, f, &p)),
+            &self.with_data(&q, Some(&qd), |m, d| m.point_jdot_qd(d, f, &p))?,
         ))
     }
 
@@ -263,7 +266,7 @@ impl PyRobotModel {
         let q = vector::<7>("q", &q)?;
         Ok(to_py_matrix(
             py,
-            &self.with_data(&q, Some(&Vec7::zeros()), |_, d| d.mass),
+            &self.with_data(&q, Some(&Vec7::zeros()), |_, d| d.mass)?,
         ))
     }
 
@@ -277,7 +280,7 @@ impl PyRobotModel {
         let (q, qd) = (vector::<7>("q", &q)?, vector::<7>("qd", &qd)?);
         Ok(to_py_matrix(
             py,
-            &self.with_data(&q, Some(&qd), |_, d| d.coriolis),
+            &self.with_data(&q, Some(&qd), |_, d| d.coriolis)?,
         ))
     }
 
@@ -290,7 +293,7 @@ impl PyRobotModel {
         let q = vector::<7>("q", &q)?;
         Ok(to_py_vector(
             py,
-            &self.with_data(&q, Some(&Vec7::zeros()), |_, d| d.gravity),
+            &self.with_data(&q, Some(&Vec7::zeros()), |_, d| d.gravity)?,
         ))
     }
 
