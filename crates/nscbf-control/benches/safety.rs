@@ -4,7 +4,7 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use nalgebra::{SymmetricEigen, Vector3};
-use nscbf_control::safety::{QpRow, QpSolverSettings, SafetyInput, SafetyLayer, SafetySettings, TwoVarQp};
+use nscbf_control::safety::{BarrierInput, QpRow, QpSolverSettings, SafetyInput, SafetyLayer, SafetySettings, TwoVarQp};
 use nscbf_control::Obstacle;
 use nscbf_model::{RobotData, RobotModel, Vec7};
 
@@ -37,20 +37,22 @@ fn bench(c: &mut Criterion) {
             .collect();
         let Ok(mut layer) = SafetyLayer::new(&SafetySettings::default(), &model, 32) else { return };
         let input = SafetyInput {
-            model: &model,
-            data: &data,
-            q: &q,
-            qd: &qd,
-            mass_inv: &mass_inv,
+            barrier: BarrierInput {
+                model: &model,
+                data: &data,
+                qd: &qd,
+                mass_inv: &mass_inv,
+                n_t: &n_t,
+                z_dq: z.dot(&dq),
+                v_n: n_t.dot(&qd),
+                u_nominal: &u,
+                obstacles: &obstacles,
+            },
             z: &z,
-            n_t: &n_t,
             dq: &dq,
-            v_n: n_t.dot(&qd),
             m_n,
-            u_nominal: &u,
             k_n: 20.0,
             d_n: 4.0,
-            obstacles: &obstacles,
             dt: 1e-3,
             t: 0.0,
             apply_qp: true,

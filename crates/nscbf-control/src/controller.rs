@@ -11,7 +11,7 @@ use crate::impedance::{decoupling_torque, nullspace_torque, pose_error, task_tor
 use crate::limits::TorqueLimiter;
 use crate::nullspace::{null_space, NullSpace, NullSpaceTracker};
 use crate::q_desired::{solve_q_desired, QDesiredSolution};
-use crate::safety::SafetyInput;
+use crate::safety::{BarrierInput, SafetyInput};
 use crate::settings::{ControllerSettings, QDesiredSettings, Variant};
 use crate::telemetry::{NominalTelemetry, Telemetry};
 
@@ -183,20 +183,22 @@ impl Controller {
 
         let apply_qp = settings.variant() == Variant::NsQp;
         let decision = self.safety.filter(&SafetyInput {
-            model: &self.model,
-            data,
-            q,
-            qd,
-            mass_inv: &mass_inv,
+            barrier: BarrierInput {
+                model: &self.model,
+                data,
+                qd,
+                mass_inv: &mass_inv,
+                n_t: &ns.n_t,
+                z_dq,
+                v_n,
+                u_nominal: &u_nominal,
+                obstacles: input.obstacles,
+            },
             z: &ns.z,
-            n_t: &ns.n_t,
             dq: &dq,
-            v_n,
             m_n: ns.m_n,
-            u_nominal: &u_nominal,
             k_n,
             d_n,
-            obstacles: input.obstacles,
             dt: self.dt,
             t,
             apply_qp,

@@ -34,34 +34,18 @@ use tank::TankTick;
 
 /// Everything the safety layer needs from the nominal controller at one tick.
 pub struct SafetyInput<'a> {
-    /// The robot model.
-    pub model: &'a RobotModel,
-    /// Model workspace updated at (q, qd): frame poses, M, C, G.
-    pub data: &'a RobotData,
-    /// Joint positions (rad).
-    pub q: &'a Vec7,
-    /// Joint velocities (rad/s).
-    pub qd: &'a Vec7,
-    /// M^-1 at q.
-    pub mass_inv: &'a Mat7,
+    /// What the barrier rows need: model, workspace at (q, qd), qd, M^-1, N^T, Z dq, v_N, k^d, obstacles.
+    pub barrier: BarrierInput<'a>,
     /// Null-space basis Z^T (unit norm, sign-continuous), as a column.
     pub z: &'a Vec7,
-    /// N^T = M Z^T (Z M Z^T)^-1, as a column.
-    pub n_t: &'a Vec7,
     /// dq = q_D - q.
     pub dq: &'a Vec7,
-    /// Null-space velocity v_N = N qd.
-    pub v_n: f64,
     /// Null-space inertia M_N = Z M Z^T.
     pub m_n: f64,
-    /// Nominal input k^d = tau_task + tau_ns (gravity excluded), the u of (21) before the QP.
-    pub u_nominal: &'a Vec7,
-    /// Nominal null-space stiffness k_n and damping d_n.
+    /// Nominal null-space stiffness k_n.
     pub k_n: f64,
-    /// Nominal null-space damping.
+    /// Nominal null-space damping d_n.
     pub d_n: f64,
-    /// Obstacle points this tick (at most the capacity given to `SafetyLayer::new`).
-    pub obstacles: &'a [Obstacle],
     /// Control period (s).
     pub dt: f64,
     /// Simulation time (s).
@@ -284,31 +268,21 @@ impl SafetyLayer {
     /// `z_rate_share` of the per-tick torque budget on every joint.
     fn z_step(&self, input: &SafetyInput<'_>, z_dq: f64) -> [f64; 2] {
         let budget = self.settings.z_rate_share * input.torque_step;
-        let nt = input.n_t.amax();
+        let nt = input.barrier.n_t.amax();
         let per = |lever: f64| if nt * lever > 1e-12 { budget / (nt * lever) } else { f64::INFINITY };
-        [per(z_dq.abs()), per(input.v_n.abs())]
+        [per(z_dq.abs()), per(input.barrier.v_n.abs())]
     }
 
     /// One tick: rows, alpha, tank row, QP (45), fallback, tank update. Always returns a finite z that
     /// keeps the tank at or above delta.
     pub fn filter(&mut self, input: &SafetyInput<'_>) -> SafetyDecision {
-        let dropped = self.evaluate_barriers(&BarrierInput {
-            model: input.model,
-            data: input.data,
-            qd: input.qd,
-            mass_inv: input.mass_inv,
-            n_t: input.n_t,
-            z_dq: input.z.dot(input.dq),
-            v_n: input.v_n,
-            u_nominal: input.u_nominal,
-            obstacles: input.obstacles,
-        });
+        let dropped = self.evaluate_barriers(&input.barrier);
         let s = &self.settings;
-        let z_dq = input.z.dot(input.dq);
+        let (z_dq, v_n) = (input.barrier.z_dq, input.barrier.v_n);
         let (k_n, d_n) = (input.k_n, input.d_n);
         let (k_in, d_in) = self.applied_prev.unwrap_or((k_n, d_n));
         let alpha = alpha::alpha(s.alpha_fraction, k_in, d_in, input.m_n, input.z.norm_squared(), s.k_c, z_dq.abs());
-        let w = input.v_n - alpha * z_dq;
+        let w = v_n - alpha * z_dq;
         let tank = TankTick::new(self.tank, self.dk_prev, input.dq.norm_squared(), w, input.dt, d_n, s.tank.delta);
         let lo_static = [s.eps_k - k_n, s.eps_d - d_n];
         // The damping the QP may apply is also bounded by the damper's discrete-time stability at this M_N.
@@ -429,7 +403,7 @@ impl SafetyLayer {
                 t.h_min_capsule = r.capsule as i32;
             }
         }
-        t.n_obstacles = input.obstacles.len().saturating_sub(dropped);
+        t.n_obstacles = input.barrier.obstacles.len().saturating_sub(dropped);
         t.obstacles_dropped = dropped;
         t.dk_n = z[0];
         t.dd_n = z[1];

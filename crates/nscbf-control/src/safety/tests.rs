@@ -42,7 +42,6 @@ fn random_vec3(rng: &mut StdRng, scale: f64) -> Vector3<f64> {
 /// J^T J) so that the test does not depend on the controller's code.
 struct State {
     data: RobotData,
-    q: Vec7,
     qd: Vec7,
     mass_inv: Mat7,
     z: Vec7,
@@ -69,25 +68,27 @@ fn state(model: &RobotModel, q: Vec7, qd: Vec7, dq: Vec7, u: Vec7) -> State {
     let m_n = (z.transpose() * data.mass * z)[0];
     let n_t = data.mass * z / m_n;
     let v_n = n_t.dot(&qd);
-    State { data, q, qd, mass_inv, z, n_t, dq, v_n, m_n, u }
+    State { data, qd, mass_inv, z, n_t, dq, v_n, m_n, u }
 }
 
 fn input<'a>(model: &'a RobotModel, s: &'a State, obstacles: &'a [Obstacle], k_n: f64, d_n: f64, apply: bool) -> SafetyInput<'a> {
     SafetyInput {
-        model,
-        data: &s.data,
-        q: &s.q,
-        qd: &s.qd,
-        mass_inv: &s.mass_inv,
+        barrier: BarrierInput {
+            model,
+            data: &s.data,
+            qd: &s.qd,
+            mass_inv: &s.mass_inv,
+            n_t: &s.n_t,
+            z_dq: s.z.dot(&s.dq),
+            v_n: s.v_n,
+            u_nominal: &s.u,
+            obstacles,
+        },
         z: &s.z,
-        n_t: &s.n_t,
         dq: &s.dq,
-        v_n: s.v_n,
         m_n: s.m_n,
-        u_nominal: &s.u,
         k_n,
         d_n,
-        obstacles,
         dt: 1e-3,
         t: 0.0,
         apply_qp: apply,
