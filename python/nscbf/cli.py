@@ -43,7 +43,9 @@ RUN_EPILOG = """\
 exit codes: 0 every episode ran to its end; 1 an episode failed (instability, bad torque, controller
 error: the recording ends with an error /log entry and the metrics file has an "error" key);
 2 bad input (unreadable or invalid scenario, unknown key, q0 outside the joint limits, bad
-controller setting, bad argument), reported before anything is written."""
+controller setting, bad argument, an --out folder that cannot be written or holds a folder named like
+an output file), reported before anything is written. A recording that cannot be written during the
+episode (disk full) is exit 1, with the error in the metrics file when it can still be written."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -152,6 +154,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ScenarioError as e:
         print(f"nscbf: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except OSError as e:  # an output that failed after the checks (e.g. the disk filled up)
+        print(f"nscbf: error: {e}", file=sys.stderr)
+        return EXIT_FAILED
     except KeyboardInterrupt:
         print("nscbf: interrupted", file=sys.stderr)
         return 130

@@ -108,9 +108,36 @@ def prepare(scenario_path: str | Path, variant: str, out_dir: str | Path) -> Pre
     except PlantError as e:
         raise ScenarioError(f"{sc.path}: {e}") from None
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ScenarioError(f"--out: {out} exists and is not a folder")
+    stems = [sc.name] if variant != "all" else [f"{sc.name}-{v}" for v in variants]
+    check_output(out, stems)
     return Prepared(sc, variants, out)
+
+
+#: what an episode named <stem> writes into the output folder
+OUTPUT_SUFFIXES = (".mcap", ".metrics.json")
+
+
+def check_output(out: Path, stems: list[str]) -> None:
+    """Raises ScenarioError (naming --out) unless the episodes can write their files into `out`: it is, or
+    can be created as, a writable folder, and no file it would replace is a folder or another non-file.
+    Writes nothing (a probe file is created and removed again in the nearest existing folder)."""
+    existing = out
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        where = "exists and is not a folder" if existing == out else f"is below {existing}, which is not a folder"
+        raise ScenarioError(f"--out: {out} {where}")
+    try:
+        with tempfile.TemporaryFile(dir=existing, prefix=".nscbf-probe-"):
+            pass
+    except OSError as e:
+        raise ScenarioError(f"--out: {out}: cannot write into {existing}: {e.strerror or e}") from None
+    for stem in stems:
+        for suffix in OUTPUT_SUFFIXES:
+            target = out / f"{stem}{suffix}"
+            if target.exists() and not target.is_file():
+                kind = "a folder" if target.is_dir() else "not a regular file"
+                raise ScenarioError(f"--out: {target} is {kind}; the episode could not replace it with its output")
 
 
 def run(scenario_path: str | Path, variant: str = "ns_qp", out_dir: str | Path = "recordings",
@@ -271,6 +298,8 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path, progress: b
                 bar.update(100)
     except (PlantError, EpisodeError) as e:
         error = str(e)
+    except OSError as e:  # the recording cannot be written (disk full, file too large, I/O error)
+        error = f"recording failed: {e}"
     except KeyboardInterrupt:
         interrupted = True
         error = "interrupted"
@@ -279,11 +308,17 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path, progress: b
     wall = time.perf_counter() - wall0
 
     t_end = done * sc.dt
-    if error is not None:
-        recorder.log(t_end, "error", f"episode failed: {error}")
-    recorder.log(t_end, "info", f"episode end after {done} ticks ({wall:.2f} s wall)"
-                 + ("" if error is None else " with an error"))
-    recorder.close()
+    try:
+        if error is not None:
+            recorder.log(t_end, "error", f"episode failed: {error}")
+        recorder.log(t_end, "info", f"episode end after {done} ticks ({wall:.2f} s wall)"
+                     + ("" if error is None else " with an error"))
+    except OSError as e:  # after a write error the /log entry may not fit either
+        error = error or f"recording failed: {e}"
+    try:
+        recorder.close()
+    except OSError as e:
+        error = error or f"recording failed when closing it: {e}"
 
     series = {k: v[:done] for k, v in series.items()}
     metrics: dict[str, Any] = {"scenario": sc.name, "variant": variant, "seed": sc.seed,
@@ -299,7 +334,10 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path, progress: b
     metrics["links"] = links
     if error is not None:
         metrics["error"] = error
-    write_json_atomic(metrics_path, metrics)
+    try:
+        write_json_atomic(metrics_path, metrics)
+    except OSError as e:
+        error = f"{error + '; ' if error else ''}the metrics file {metrics_path} could not be written: {e}"
     if interrupted:
         raise KeyboardInterrupt
     return EpisodeResult(variant, mcap_path, metrics_path, metrics, series, error)
