@@ -2,7 +2,8 @@
 
 Exit codes: 0 success, 1 an episode failed (the recording ends with an error /log entry), 2 bad input
 (scenario file, key or argument; nothing is written). Errors go to stderr as `nscbf: error: ...`.
-Subcommands: run, check (the regression gate), report (figures from recordings).
+Subcommands: run, check (the regression gate), report (figures from recordings), campaign
+(randomized families: sample, run, report, replay, search).
 """
 
 from __future__ import annotations
@@ -97,7 +98,14 @@ def _add_report(sub: Any) -> None:
     add_report_parser(sub)
 
 
-SUBCOMMANDS: dict[str, Callable[[Any], None]] = {"run": _add_run, "check": _add_check, "report": _add_report}
+def _add_campaign(sub: Any) -> None:
+    from nscbf.campaign.cli import add_campaign_parser
+
+    add_campaign_parser(sub)
+
+
+SUBCOMMANDS: dict[str, Callable[[Any], None]] = {"run": _add_run, "check": _add_check, "report": _add_report,
+                                                  "campaign": _add_campaign}
 
 SUMMARY_COLUMNS = (
     ("variant", "variant", "{}"),

@@ -13,6 +13,7 @@ Series (row i belongs to the tick at time t[i]; L links in the order of the mode
     ctrl_h_min (N,)        the controller's own h_min
     qp_active (N,), qp_infeasible (N,), torque_saturated (N,), rate_limited (N,)  booleans
     tank (N,)              energy tank T (J)
+    k_n, d_n, dk_n, dd_n (N,)  nominal null-space stiffness and damping and the QP's variation of them
 
 Definitions (docs/scenarios.md repeats them):
 - h_i = sgn(D_i - D_s,i) sqrt(2 a_br |D_i - D_s,i|) + dD_i/dt, D_s,i = r_link,i + r_o: the paper's (31)
@@ -138,10 +139,21 @@ def compute_metrics(
         "contact_events": events,
         "torque_saturation_ticks": int(np.count_nonzero(series["torque_saturated"])),
         "rate_limit_ticks": int(np.count_nonzero(series["rate_limited"])),
+        # the null-space stiffness and damping the QP left at the end, as a fraction of nominal (1: restored)
+        "k_n_final_ratio": _final_ratio(series, "k_n", "dk_n"),
+        "d_n_final_ratio": _final_ratio(series, "d_n", "dd_n"),
         "controller_h_min": float(np.min(series["ctrl_h_min"])),
         "controller_h_min_t": float(t[int(np.argmin(series["ctrl_h_min"]))]),
     }
     return out
+
+
+def _final_ratio(series: dict[str, F64], nominal: str, change: str) -> float | None:
+    """(nominal + change) / nominal at the last tick; None when the series lacks them or nominal is 0."""
+    if nominal not in series or change not in series:
+        return None
+    nom = float(series[nominal][-1])
+    return (nom + float(series[change][-1])) / nom if nom != 0.0 else None
 
 
 def main_task_deviation(a: dict[str, F64], b: dict[str, F64]) -> tuple[float, float]:

@@ -72,7 +72,7 @@ BOOLEAN_SERIES = frozenset({"qp_active", "qp_infeasible", "torque_saturated", "r
 #: What `compute_metrics` reads (see nscbf.metrics).
 METRICS_SERIES = ("t", "q", "qd", "tip_position", "tip_quat", "ref_position", "ref_quat", "surface", "centre",
                   "closing", "contacts", "ctrl_h_min", "qp_active", "qp_infeasible", "tank",
-                  "torque_saturated", "rate_limited")
+                  "torque_saturated", "rate_limited", "k_n", "d_n", "dk_n", "dd_n")
 
 #: Metadata record with compute_metrics' parameters: a_br, safety_distance (JSON list), q_mid (JSON list).
 METRICS_RECORD = "metrics"

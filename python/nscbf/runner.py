@@ -22,7 +22,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Sequence
 
 import mujoco
 import numpy as np
@@ -77,8 +77,8 @@ class EpisodeResult:
     """One episode: where it was written, its metrics, and the per-tick series they came from."""
 
     variant: str
-    mcap_path: Path
-    metrics_path: Path
+    mcap_path: Path | None  # None when the episode ran with record=False
+    metrics_path: Path | None
     metrics: dict[str, Any]
     series: dict[str, np.ndarray] = field(repr=False)
     error: str | None = None
@@ -145,22 +145,35 @@ def run(scenario_path: str | Path, variant: str = "ns_qp", out_dir: str | Path =
     """Runs one variant or all three; file names as documented in the CLI help."""
     prep = prepare(scenario_path, variant, out_dir)
     prep.out_dir.mkdir(parents=True, exist_ok=True)
+    name = prep.scenario.name
+    return run_variants(prep.scenario, prep.variants, prep.out_dir, progress=progress,
+                        stem=(lambda v: name) if variant != "all" else (lambda v: f"{name}-{v}"))
+
+
+def run_variants(sc: scn.Scenario, variants: Sequence[str], out_dir: str | Path | None, *, progress: bool = True,
+                 stem: Callable[[str], str] | None = None, record: bool = True) -> list[EpisodeResult]:
+    """Runs several variants of one scenario, no_qp first when it is among them, and gives each of the
+    others its main_task_deviation_m/_rad against no_qp (0 for no_qp itself). Results come back in the
+    order run (ALL_ORDER)."""
+    ordered = [v for v in ALL_ORDER if v in variants]
+    with_baseline = "no_qp" in ordered and len(ordered) > 1
     results: list[EpisodeResult] = []
     baseline: EpisodeResult | None = None
-    for v in prep.variants:
-        stem = prep.scenario.name if variant != "all" else f"{prep.scenario.name}-{v}"
-        res = run_episode(prep.scenario, v, prep.out_dir, progress=progress, stem=stem)
-        if v == "no_qp":
-            baseline = res
-        elif variant == "all" and baseline is not None and baseline.error is None and res.error is None:
-            dev_m, dev_rad = main_task_deviation(res.series, baseline.series)
+    for v in ordered:
+        res = run_episode(sc, v, out_dir, progress=progress, stem=stem(v) if stem else None, record=record)
+        if with_baseline and res.error is None:
+            if v == "no_qp":
+                baseline = res
+                dev_m, dev_rad = 0.0, 0.0
+            elif baseline is not None:
+                dev_m, dev_rad = main_task_deviation(res.series, baseline.series)
+            else:  # no_qp failed: nothing to compare against
+                results.append(res)
+                continue
             res.metrics["main_task_deviation_m"] = dev_m
             res.metrics["main_task_deviation_rad"] = dev_rad
-            write_json_atomic(res.metrics_path, res.metrics)
-        if variant == "all" and v == "no_qp" and res.error is None:
-            res.metrics["main_task_deviation_m"] = 0.0
-            res.metrics["main_task_deviation_rad"] = 0.0
-            write_json_atomic(res.metrics_path, res.metrics)
+            if res.metrics_path is not None:
+                write_json_atomic(res.metrics_path, res.metrics)
         results.append(res)
     return results
 
@@ -210,12 +223,12 @@ def metadata(sc: scn.Scenario, variant: str, links: list[str], controller: Any, 
     }
 
 
-def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path, progress: bool = True,
-                stem: str | None = None, sensor: Sensor | None = None) -> EpisodeResult:
+def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, progress: bool = True,
+                stem: str | None = None, sensor: Sensor | None = None, record: bool = True) -> EpisodeResult:
     """One closed-loop episode. Writes OUT/<stem>.mcap and OUT/<stem>.metrics.json. A failure during the
     episode is logged in the recording, stored in the result's `error` and in the metrics file
-    (`error` key); it does not raise."""
-    out_dir = Path(out_dir)
+    (`error` key); it does not raise. With record=False it writes nothing (out_dir is unused) and only
+    returns the metrics and series: campaigns run thousands of episodes this way."""
     stem = stem or sc.name
     model = scn.load_model(sc)
     controller = scn.make_controller(sc, model, variant)
@@ -237,11 +250,15 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path, progress: b
     series["ref_position"][:] = ref.position
     series["ref_quat"][:] = ref.quat
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    mcap_path = out_dir / f"{stem}.mcap"
-    metrics_path = out_dir / f"{stem}.metrics.json"
-    recorder = nscbf.Recorder(str(mcap_path), model, metadata(sc, variant, links, controller, model, safety_distance))
-    recorder.register_json_channel("/truth", "nscbf.Truth", json.dumps(TRUTH_SCHEMA))
+    mcap_path = metrics_path = None
+    recorder: Any = _NoRecording()
+    if record:
+        out_dir = Path(out_dir or ".")
+        out_dir.mkdir(parents=True, exist_ok=True)
+        mcap_path = out_dir / f"{stem}.mcap"
+        metrics_path = out_dir / f"{stem}.metrics.json"
+        recorder = nscbf.Recorder(str(mcap_path), model, metadata(sc, variant, links, controller, model, safety_distance))
+        recorder.register_json_channel("/truth", "nscbf.Truth", json.dumps(TRUTH_SCHEMA))
 
     q0 = np.asarray(sc.robot.q0, dtype=float)
     plant.reset(q0, head.position[0], head.linear_velocity[0])
@@ -277,14 +294,15 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path, progress: b
             tip_p, tip_q = plant.tip_pose()
             h = _store(series, k, plant, truth, tip_p, tip_q, tel, a_br, safety_distance)
 
-            recorder.record_tick(t, controller, q, qd, obstacles, ref.position[k], ref.quat[k],
-                                 k % visual_every == 0)
-            recorder.log_json("/truth", t, json.dumps({
-                "t": t, "surface": truth["surface"].tolist(), "centre": truth["centre"].tolist(),
-                "closing": truth["closing"].tolist(), "h": h.tolist(), "h_min": float(h.min()),
-                "contacts": int(truth["contacts"]), "tip_position": tip_p.tolist(), "tip_quat": tip_q.tolist(),
-                "ref_position": ref.position[k].tolist(), "ref_quat": ref.quat[k].tolist(),
-            }))
+            if record:
+                recorder.record_tick(t, controller, q, qd, obstacles, ref.position[k], ref.quat[k],
+                                     k % visual_every == 0)
+                recorder.log_json("/truth", t, json.dumps({
+                    "t": t, "surface": truth["surface"].tolist(), "centre": truth["centre"].tolist(),
+                    "closing": truth["closing"].tolist(), "h": h.tolist(), "h_min": float(h.min()),
+                    "contacts": int(truth["contacts"]), "tip_position": tip_p.tolist(), "tip_quat": tip_q.tolist(),
+                    "ref_position": ref.position[k].tolist(), "ref_quat": ref.quat[k].tolist(),
+                }))
             active, infeasible = bool(tel["qp_active"]), bool(tel["infeasible"])
             if active != prev_active:
                 recorder.log(t, "info", "QP constraint active" if active else "QP constraint inactive")
@@ -334,13 +352,24 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path, progress: b
     metrics["links"] = links
     if error is not None:
         metrics["error"] = error
-    try:
-        write_json_atomic(metrics_path, metrics)
-    except OSError as e:
-        error = f"{error + '; ' if error else ''}the metrics file {metrics_path} could not be written: {e}"
+    if metrics_path is not None:
+        try:
+            write_json_atomic(metrics_path, metrics)
+        except OSError as e:
+            error = f"{error + '; ' if error else ''}the metrics file {metrics_path} could not be written: {e}"
     if interrupted:
         raise KeyboardInterrupt
     return EpisodeResult(variant, mcap_path, metrics_path, metrics, series, error)
+
+
+class _NoRecording:
+    """Stands in for the Recorder when an episode records nothing (record=False)."""
+
+    def log(self, t: float, level: str, message: str) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
 
 
 def write_json_atomic(path: Path, value: Any) -> None:

@@ -92,10 +92,12 @@ class Scenario:
 class _Ctx:
     """Carries the file name into every error."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, key_prefix: str = "") -> None:
         self.path = path
+        self.key_prefix = key_prefix  # e.g. "base." when the scenario is a table inside a family file
 
     def error(self, key: str, msg: str) -> ScenarioError:
+        key = self.key_prefix + key if key else self.key_prefix.rstrip(".")
         return ScenarioError(f"{self.path}: {key}: {msg}" if key else f"{self.path}: {msg}")
 
     def table(self, value: Any, key: str, required: set[str], optional: set[str]) -> dict[str, Any]:
@@ -182,7 +184,14 @@ def load(path: str | Path) -> Scenario:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ctx.error("", f"not valid TOML: {e}") from None
+    return from_dict(doc, path, text)
 
+
+def from_dict(doc: dict[str, Any], path: Path, text: str, key_prefix: str = "") -> Scenario:
+    """Validates a scenario already parsed from TOML. `path` names it in errors and anchors relative paths
+    (robot.urdf); `key_prefix` is put before every key in errors (a scenario that is a table of a bigger
+    file, such as a campaign family's [base]); `text` is what gets recorded."""
+    ctx = _Ctx(path, key_prefix)
     ctx.table(doc, "", {"scenario", "robot", "task", "head", "controller"}, {"scene", "expect"})
 
     sc = ctx.table(doc["scenario"], "scenario", {"name", "duration", "seed"},
