@@ -95,6 +95,30 @@ pub enum ModelError {
         /// What exactly is wrong.
         reason: String,
     },
+    /// The collision capsules do not follow the convention: one per moving link and the hand.
+    #[error(
+        "link '{link}': {reason} (nscbf needs one <collision> capsule per moving link and one on the hand, \
+         docs/model.md)"
+    )]
+    Capsules {
+        /// The link at fault.
+        link: String,
+        /// What exactly is wrong.
+        reason: String,
+    },
+    /// The tip is moved by too few joints: its Jacobian is rank-deficient at every configuration.
+    #[error(
+        "tip frame '{tip}' is moved by {joints} joint(s); the 6-dimensional Cartesian task needs at least \
+         {needed} (its Jacobian would be singular everywhere)"
+    )]
+    SingularTip {
+        /// The requested tip.
+        tip: String,
+        /// Revolute joints between the root and the tip.
+        joints: usize,
+        /// The least that gives a full-rank Jacobian.
+        needed: usize,
+    },
     /// Any of the above, found while loading the file `path`.
     #[error("{path}: {source}")]
     InFile {

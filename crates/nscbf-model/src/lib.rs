@@ -149,11 +149,14 @@ impl RobotModel {
     /// Loads and validates a URDF file; `tip` names the frame of [`RobotData::tip_pose`]. Meshes are never
     /// resolved. Errors are [`ModelError::InFile`] naming `path`.
     pub fn from_urdf_file(path: &Path, tip: &str) -> Result<Self, ModelError> {
+        use std::io::Read;
         let name = path.display().to_string();
-        let xml = std::fs::read_to_string(path).map_err(|source| ModelError::Io {
-            path: name.clone(),
-            source,
-        })?;
+        let io = |source| ModelError::Io { path: name.clone(), source };
+        // Read at most one byte past the limit, so that a huge file is refused without reading it whole.
+        let mut xml = String::new();
+        std::fs::File::open(path)
+            .and_then(|f| f.take(loader::MAX_URDF_BYTES as u64 + 1).read_to_string(&mut xml))
+            .map_err(io)?;
         Self::from_urdf_str(&xml, tip).map_err(|e| ModelError::InFile {
             path: name,
             source: Box::new(e),

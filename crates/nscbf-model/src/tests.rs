@@ -444,3 +444,86 @@ fn error_malformed_xml_is_a_parse_error() {
     let e = load_err(&URDF.replacen("</robot>", "", 1), "panda_link8");
     assert!(e.contains("not a valid URDF"), "{e}");
 }
+
+#[test]
+fn error_a_number_that_is_not_one_names_the_link_or_joint() {
+    let e = load_err(&edited("<mass value=\"3.228604\"/>", "<mass value=\"heavy\"/>"), "panda_link8");
+    assert!(e.contains("link 'panda_link3'") && e.contains("<inertial><mass>") && e.contains("heavy"), "{e}");
+    let e = load_err(&edited("effort=\"87\"", "effort=\"1e999\""), "panda_link8");
+    assert!(e.contains("joint 'panda_joint1'") && e.contains("effort") && e.contains("finite"), "{e}");
+    let e = load_err(&edited("<axis xyz=\"0 0 1\"/>", "<axis xyz=\"0 1\"/>"), "panda_link8");
+    assert!(e.contains("joint 'panda_joint1' <axis> xyz") && e.contains("3 finite numbers"), "{e}");
+}
+
+#[test]
+fn error_inertia_not_positive_definite_or_impossible_names_the_link() {
+    let link3 = "ixx=\"0.037242\" ixy=\"-0.004761\" ixz=\"-0.011396\" iyy=\"0.036155\" iyz=\"-0.012805\" izz=\"0.01083\"";
+    let e = load_err(&edited(link3, "ixx=\"0.01\" ixy=\"0\" ixz=\"0\" iyy=\"-0.01\" iyz=\"0\" izz=\"0.01\""), "panda_link8");
+    assert!(e.contains("'panda_link3'") && e.contains("positive definite"), "{e}");
+    // Principal moments 0.01, 0.01, 0.03: 0.01 + 0.01 < 0.03, no rigid body has them.
+    let e = load_err(&edited(link3, "ixx=\"0.01\" ixy=\"0\" ixz=\"0\" iyy=\"0.01\" iyz=\"0\" izz=\"0.03\""), "panda_link8");
+    assert!(e.contains("'panda_link3'") && e.contains("triangle inequality"), "{e}");
+    // A thin rod (A + B = C exactly) is a rigid body.
+    let rod = edited(link3, "ixx=\"0.01\" ixy=\"0\" ixz=\"0\" iyy=\"0.01\" iyz=\"0\" izz=\"0.02\"");
+    assert!(RobotModel::from_urdf_str(&rod, "panda_link8").is_ok());
+    let e = load_err(&edited("<mass value=\"3.228604\"/>", "<mass value=\"5e-324\"/>"), "panda_link8");
+    assert!(e.contains("'panda_link3'") && e.contains("mass"), "{e}");
+    let e = load_err(&edited("<mass value=\"3.228604\"/>", "<mass value=\"1e300\"/>"), "panda_link8");
+    assert!(e.contains("'panda_link3'") && e.contains("mass"), "{e}");
+}
+
+/// The `<collision>...</collision>` element of `link`.
+fn collision_block(link: &str) -> &'static str {
+    let start = URDF.find(&format!("<collision name=\"{link}_capsule\">")).unwrap_or(0);
+    let len = URDF[start..].find("</collision>").unwrap_or(0) + "</collision>".len();
+    &URDF[start..start + len]
+}
+
+#[test]
+fn error_capsules_not_one_per_moving_link_and_the_hand_names_the_link() {
+    let c4 = collision_block("panda_link4");
+    let e = load_err(&edited(c4, ""), "panda_link8");
+    assert!(e.contains("link 'panda_link4'") && e.contains("no <collision> capsule"), "{e}");
+    // two on link4 (link5's moved there): link4 is named first
+    let c5 = collision_block("panda_link5");
+    let e = load_err(&edited(c5, "").replacen(c4, &format!("{c4}{c5}"), 1), "panda_link8");
+    assert!(e.contains("link 'panda_link4'") && e.contains("2 capsules"), "{e}");
+    let e = load_err(&edited(collision_block("panda_hand"), ""), "panda_link8");
+    assert!(e.contains("no capsule on the hand") && e.contains("panda_link8, panda_hand, panda_hand_tcp"), "{e}");
+    let hand = collision_block("panda_hand");
+    let on_tcp = edited("<link name=\"panda_hand_tcp\">", &format!("<link name=\"panda_hand_tcp\">{hand}"));
+    let e = load_err(&on_tcp, "panda_link8");
+    assert!(e.contains("link 'panda_hand_tcp'") && e.contains("already has a capsule on 'panda_hand'"), "{e}");
+    let on_base = edited("<link name=\"panda_link0\">", &format!("<link name=\"panda_link0\">{hand}"));
+    let e = load_err(&on_base, "panda_link8");
+    assert!(e.contains("link 'panda_link0'") && e.contains("never moves"), "{e}");
+    let mesh = c4.replace(
+        "<capsule radius=\"0.072\" length=\"0.123685083983478\"/>",
+        "<mesh filename=\"link4.stl\"/>",
+    );
+    let e = load_err(&edited(c4, &mesh), "panda_link8");
+    assert!(e.contains("link 'panda_link4'") && e.contains("not a <capsule>"), "{e}");
+}
+
+#[test]
+fn error_a_tip_moved_by_fewer_than_six_joints_is_singular_everywhere() {
+    for (tip, joints) in [("panda_link0", 0), ("panda_link1", 1), ("panda_link5", 5)] {
+        let e = load_err(URDF, tip);
+        assert!(e.contains(&format!("tip frame '{tip}' is moved by {joints} joint")) && e.contains("singular"), "{e}");
+    }
+    assert!(RobotModel::from_urdf_str(URDF, "panda_link6").is_ok());
+}
+
+#[test]
+fn hostile_files_are_refused_before_urdf_rs_parses_them() {
+    // 200,000 nested elements inside a link: urdf-rs's recursive parser would overflow the stack.
+    let deep = edited(
+        "<link name=\"panda_link8\">",
+        &format!("<link name=\"panda_link8\">{}{}", "<x>".repeat(200_000), "</x>".repeat(200_000)),
+    );
+    let e = load_err(&deep, "panda_link8");
+    assert!(e.contains("not a valid URDF") && e.contains("nested deeper than 64"), "{e}");
+    let huge = format!("{URDF}<!--{}-->", " ".repeat(loader::MAX_URDF_BYTES));
+    let e = load_err(&huge, "panda_link8");
+    assert!(e.contains("more than the 16777216 accepted"), "{e}");
+}

@@ -21,12 +21,31 @@ impl<'a> Element<'a> {
     }
 }
 
-/// All elements of `xml` in document order, or a message saying where the scan failed.
+/// Deepest element nesting accepted. A URDF needs 5 (robot/link/collision/geometry/capsule); the limit
+/// is what stops a hostile file before urdf-rs, whose parser recurses once per level and overflows the
+/// stack at about 15,000.
+pub(crate) const MAX_DEPTH: usize = 64;
+/// Most elements accepted (the Panda's URDF has about 200; a large robot with transmissions and plugins a
+/// few thousand).
+pub(crate) const MAX_ELEMENTS: usize = 100_000;
+
+/// All elements of `xml` in document order, or a message saying where the scan failed. Iterative, with
+/// the depth and element-count limits above checked as it goes.
 pub(crate) fn scan(xml: &str) -> Result<Vec<Element<'_>>, String> {
     let mut out: Vec<Element<'_>> = Vec::new();
     let mut stack: Vec<usize> = Vec::new();
     let mut rest = xml;
     while let Some(lt) = rest.find('<') {
+        if out.len() > MAX_ELEMENTS {
+            return Err(format!("more than {MAX_ELEMENTS} elements (the limit for a URDF)"));
+        }
+        if stack.len() > MAX_DEPTH {
+            let path: Vec<&str> = stack.iter().take(3).filter_map(|&i| out.get(i).map(|e| e.name)).collect();
+            return Err(format!(
+                "elements nested deeper than {MAX_DEPTH} levels (below <{}> ...; the limit for a URDF)",
+                path.join("><")
+            ));
+        }
         rest = &rest[lt..];
         // Skip the constructs that are not elements.
         let skip_to = |rest: &str, open: &str, close: &str| -> Option<Result<usize, String>> {
@@ -136,6 +155,19 @@ mod tests {
         assert_eq!(els[4].parent, Some(0));
         assert_eq!(els[4].attr("name"), Some("a>b"));
         assert_eq!(els[3].attr("effort"), None);
+    }
+
+    #[test]
+    fn rejects_deep_nesting_and_too_many_elements_without_recursing() {
+        // 200,000 levels: a recursive parser would overflow the stack long before.
+        let deep = format!("<robot>{}{}</robot>", "<a>".repeat(200_000), "</a>".repeat(200_000));
+        let e = scan(&deep).err().unwrap_or_default();
+        assert!(e.contains("nested deeper than 64"), "{e}");
+        let ok = format!("<robot>{}{}</robot>", "<a>".repeat(MAX_DEPTH - 1), "</a>".repeat(MAX_DEPTH - 1));
+        assert!(scan(&ok).is_ok());
+        let wide = format!("<robot>{}</robot>", "<a/>".repeat(MAX_ELEMENTS + 1));
+        let e = scan(&wide).err().unwrap_or_default();
+        assert!(e.contains("more than 100000 elements"), "{e}");
     }
 
     #[test]
