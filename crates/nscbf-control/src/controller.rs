@@ -129,6 +129,18 @@ impl Controller {
         finite("q", q.as_slice())?;
         self.model.update(&mut self.data, q, &Vec7::zeros());
         finite_computed("gravity torque", self.data.gravity.as_slice(), 0.0)?;
+        // The first tick has no previous Z to fall back on: the tip Jacobian must have full rank at q.
+        let manipulability = crate::nullspace::minors_null_vector(&self.data.jacobian).norm();
+        if !(manipulability >= crate::nullspace::RANK_EPS) {
+            return Err(ControlError::Input {
+                what: "q",
+                reason: format!(
+                    "the tip Jacobian is singular here (manipulability {manipulability:.1e} < {:e}), so the null \
+                     space is undefined; start away from the singularity",
+                    crate::nullspace::RANK_EPS
+                ),
+            });
+        }
         self.tracker.reset();
         self.q_d = *q;
         self.limiter.reset(&self.data.gravity);
@@ -400,6 +412,17 @@ mod tests {
 
     fn q0() -> Vec7 {
         Vec7::from_column_slice(&[0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
+    }
+
+    #[test]
+    fn reset_at_a_singular_configuration_is_an_error_naming_q() {
+        let mut c = controller(Variant::NsQp);
+        // q = 0: joints 1 and 3 are coaxial, the tip Jacobian has rank 5.
+        match c.reset(&Vec7::zeros()) {
+            Err(ControlError::Input { what: "q", reason }) => assert!(reason.contains("singular"), "{reason}"),
+            other => panic!("expected a singular-q error, got {other:?}"),
+        }
+        assert!(c.reset(&q0()).is_ok());
     }
 
     fn input_at<'a>(c: &Controller, q: Vec7, t: f64, obstacles: &'a [Obstacle]) -> ControlInput<'a> {

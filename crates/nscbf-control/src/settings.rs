@@ -93,6 +93,30 @@ pub struct ControllerSettings {
 
 /// Largest obstacle capacity accepted (the safety QP has one row per capsule and obstacle point).
 const MAX_OBSTACLES_LIMIT: usize = 256;
+/// Largest impedance gain accepted (N/m, Nm/rad, Ns/m, Nms/rad): far beyond any arm (the Panda's
+/// Cartesian stiffness tops out at a few thousand), and far enough from f64's range that gain times error
+/// stays finite before the torque saturation.
+pub const MAX_GAIN: f64 = 1e6;
+/// Largest torque rate limit accepted (Nm/s); 1e9 leaves the limit inactive at any control rate.
+const MAX_TORQUE_RATE_LIMIT: f64 = 1e9;
+
+/// Serde for a threshold where +infinity means "none": JSON has no infinity, so it is written as null and
+/// null is read back as +infinity; `to_json` output then round-trips through `from_json`.
+pub(crate) mod infinity_as_null {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub(crate) fn serialize<S: Serializer>(x: &f64, s: S) -> Result<S::Ok, S::Error> {
+        if *x == f64::INFINITY {
+            s.serialize_none()
+        } else {
+            s.serialize_f64(*x)
+        }
+    }
+
+    pub(crate) fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::INFINITY))
+    }
+}
 
 impl Default for ControllerSettings {
     /// The defaults (see each builder method for the reason of its value).
@@ -148,14 +172,18 @@ impl ControllerSettings {
             ("cartesian_damping", &self.cartesian_damping, "damping"),
         ] {
             for (i, &x) in values.iter().enumerate() {
-                if !(x.is_finite() && x >= 0.0) {
-                    return Err(SettingsError::new(format!("{name}[{i}]"), format!("{what} must be finite and >= 0, got {x}")));
+                if !(x.is_finite() && (0.0..=MAX_GAIN).contains(&x)) {
+                    return Err(SettingsError::new(format!("{name}[{i}]"), format!("{what} must be in [0, {MAX_GAIN:e}], got {x}")));
                 }
             }
         }
         // Lemma III.1 and the positivity constraints (44) need k_n > 0 and d_n > 0.
-        positive("nullspace_stiffness", self.nullspace_stiffness)?;
-        positive("nullspace_damping", self.nullspace_damping)?;
+        for (key, x) in [("nullspace_stiffness", self.nullspace_stiffness), ("nullspace_damping", self.nullspace_damping)] {
+            positive(key, x)?;
+            if x > MAX_GAIN {
+                return Err(SettingsError::new(key, format!("must be <= {MAX_GAIN:e}, got {x}")));
+            }
+        }
         let qd = &self.q_desired;
         if !(1..=1000).contains(&qd.max_iterations) {
             return Err(SettingsError::new("q_desired.max_iterations", format!("must be in 1..=1000, got {}", qd.max_iterations)));
@@ -167,10 +195,17 @@ impl ControllerSettings {
             return Err(SettingsError::new("torque_limit_scale", format!("must be in (0, 1], got {s}")));
         }
         positive("torque_rate_limit", self.torque_rate_limit)?;
-        if self.max_obstacles > MAX_OBSTACLES_LIMIT {
+        if self.torque_rate_limit > MAX_TORQUE_RATE_LIMIT {
+            return Err(SettingsError::new(
+                "torque_rate_limit",
+                format!("must be <= {MAX_TORQUE_RATE_LIMIT:e} (which already never limits), got {}", self.torque_rate_limit),
+            ));
+        }
+        // At least one: the scenario's head is always one obstacle point.
+        if !(1..=MAX_OBSTACLES_LIMIT).contains(&self.max_obstacles) {
             return Err(SettingsError::new(
                 "max_obstacles",
-                format!("must be <= {MAX_OBSTACLES_LIMIT}, got {}", self.max_obstacles),
+                format!("must be in [1, {MAX_OBSTACLES_LIMIT}], got {}", self.max_obstacles),
             ));
         }
         self.safety
@@ -389,6 +424,24 @@ mod tests {
         assert_eq!(err(r#"{"q_desired": {"max_iterations": 0}}"#).key, "q_desired.max_iterations");
         assert_eq!(err(r#"{"q_desired": {"step_limit": -0.1}}"#).key, "q_desired.step_limit");
         assert_eq!(err(r#"{"max_obstacles": 100000}"#).key, "max_obstacles");
+        assert_eq!(err(r#"{"max_obstacles": 0}"#).key, "max_obstacles");
+        assert_eq!(err(r#"{"nullspace_stiffness": 1e308}"#).key, "nullspace_stiffness");
+        assert_eq!(err(r#"{"cartesian_stiffness": [1e7, 1, 1, 1, 1, 1]}"#).key, "cartesian_stiffness[0]");
+        assert_eq!(err(r#"{"torque_rate_limit": 1e300}"#).key, "torque_rate_limit");
+    }
+
+    #[test]
+    fn effective_settings_round_trip_through_json_with_infinite_thresholds_as_null() {
+        let s = ControllerSettings::from_json(r#"{"safety": {"activation_distance": 0.5}}"#).unwrap();
+        let json = s.to_json();
+        let value: serde_json::Value = serde_json::from_str(&json).unwrap();
+        assert!(value["safety"]["activation_h"].is_null(), "{json}");
+        assert!(value["safety"]["solver"]["time_limit"].is_null(), "{json}");
+        assert_eq!(value["safety"]["activation_distance"], 0.5);
+        let back = ControllerSettings::from_json(&json).unwrap();
+        assert_eq!(back.to_json(), json);
+        assert_eq!(back.safety().activation_h, f64::INFINITY);
+        assert_eq!(back.safety().activation_distance, 0.5);
     }
 
     #[test]

@@ -38,6 +38,7 @@ pub struct QpSolverSettings {
     pub max_iter: u32,
     /// Wall-clock limit of one solve (s); past it the status is MaxTime and the fallback runs. Default
     /// infinity: a simulation must not depend on the machine's load (set it for real-time use).
+    #[serde(with = "crate::settings::infinity_as_null")]
     pub time_limit: f64,
     /// Absolute and relative duality-gap tolerance.
     pub tol_gap: f64,
@@ -412,7 +413,14 @@ impl TieredQp {
 /// Unit row in y with its right-hand side; zero, non-finite and out-of-box rows become constant rows of
 /// the same verdict within a box of circumscribed radius `radius`.
 fn normalise(y: [f64; 3], b: f64, radius: f64) -> ([f64; 3], f64) {
-    let norm = (y[0] * y[0] + y[1] * y[1] + y[2] * y[2]).sqrt();
+    // Scaled by the largest entry first, so that rows beyond 1e154 do not overflow when squared.
+    let scale = y[0].abs().max(y[1].abs()).max(y[2].abs());
+    let norm = if scale > 0.0 && scale.is_finite() {
+        let [u, v, w] = [y[0] / scale, y[1] / scale, y[2] / scale];
+        scale * (u * u + v * v + w * w).sqrt()
+    } else {
+        scale
+    };
     if !(norm.is_finite() && b.is_finite()) {
         return ([0.0; 3], -1.0);
     }
@@ -421,4 +429,21 @@ fn normalise(y: [f64; 3], b: f64, radius: f64) -> ([f64; 3], f64) {
         return ([0.0; 3], if rhs >= 0.0 { 1.0 } else { -1.0 });
     }
     ([y[0] / norm, y[1] / norm, y[2] / norm], rhs)
+}
+
+#[cfg(test)]
+mod normalise_tests {
+    use super::normalise;
+
+    #[test]
+    fn rows_scaled_beyond_1e154_keep_their_direction_and_bound() {
+        // y . [3, 4, 0] / 5 <= 1 scaled by 1e154 and 1e300: squaring the entries would overflow to inf.
+        for scale in [1.0, 1e154, 1e300, 1e-300] {
+            let (y, rhs) = normalise([3.0 * scale, 4.0 * scale, 0.0], 5.0 * scale, 10.0);
+            assert!((y[0] - 0.6).abs() < 1e-15 && (y[1] - 0.8).abs() < 1e-15 && y[2] == 0.0, "{scale}: {y:?}");
+            assert!((rhs - 1.0).abs() < 1e-15, "{scale}: {rhs}");
+        }
+        assert_eq!(normalise([f64::NAN, 1.0, 0.0], 1.0, 10.0), ([0.0; 3], -1.0));
+        assert_eq!(normalise([f64::INFINITY, 1.0, 0.0], 1.0, 10.0), ([0.0; 3], -1.0));
+    }
 }

@@ -72,8 +72,10 @@ pub struct SafetySettings {
     /// Floor of sqrt|2 a_br (d_i - D_s,i)| in the a_br d_dot / sqrt term (m/s), > 0.
     pub sqrt_floor: f64,
     /// Rows with h_i above this are relaxed to `0 <= 1` (m/s); infinity keeps all rows.
+    #[serde(with = "crate::settings::infinity_as_null")]
     pub activation_h: f64,
     /// Rows with d_i above this are relaxed (m); infinity keeps all rows.
+    #[serde(with = "crate::settings::infinity_as_null")]
     pub activation_distance: f64,
     /// alpha as this fraction of the bound (19), in (0, 1).
     pub alpha_fraction: f64,
