@@ -1,7 +1,8 @@
 """Typed stub for the native module built from crates/nscbf-py (pyo3).
 
-Arrays are float64 numpy arrays. Every function checks shapes and finiteness of its inputs and raises
-ValueError naming the argument; a Rust panic never reaches Python (it becomes RuntimeError).
+Arrays are float64 numpy arrays. Every function checks its array inputs and names the argument:
+TypeError for what is not a float64 array (a list, float32), ValueError for a wrong shape or a NaN/inf;
+a Rust panic never reaches Python (it becomes RuntimeError).
 Quaternions are [w, x, y, z].
 """
 

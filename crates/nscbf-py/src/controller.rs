@@ -2,7 +2,7 @@
 //! `solve_q_desired` (standalone null space and q_D of (16) for a model).
 
 use nalgebra::{Isometry3, Matrix3, Quaternion, Rotation3, Translation3, UnitQuaternion};
-use numpy::{PyArray1, PyReadonlyArray1, PyReadonlyArray2};
+use numpy::PyArray1;
 use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -56,7 +56,7 @@ impl PyController {
     }
 
     /// Start of an episode at configuration q (robot at rest).
-    fn reset(&mut self, q: PyReadonlyArray1<'_, f64>) -> PyResult<()> {
+    fn reset(&mut self, q: Bound<'_, PyAny>) -> PyResult<()> {
         let q = vector::<7>("q", &q)?;
         guard(|| self.inner.reset(&q).map_err(control_error))
     }
@@ -68,13 +68,13 @@ impl PyController {
         &mut self,
         py: Python<'py>,
         t: f64,
-        q: PyReadonlyArray1<'py, f64>,
-        qd: PyReadonlyArray1<'py, f64>,
-        ref_position: PyReadonlyArray1<'py, f64>,
-        ref_quat: PyReadonlyArray1<'py, f64>,
-        ref_linear_velocity: PyReadonlyArray1<'py, f64>,
-        ref_angular_velocity: PyReadonlyArray1<'py, f64>,
-        obstacles: PyReadonlyArray2<'py, f64>,
+        q: Bound<'py, PyAny>,
+        qd: Bound<'py, PyAny>,
+        ref_position: Bound<'py, PyAny>,
+        ref_quat: Bound<'py, PyAny>,
+        ref_linear_velocity: Bound<'py, PyAny>,
+        ref_angular_velocity: Bound<'py, PyAny>,
+        obstacles: Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         if !t.is_finite() {
             return Err(value_error(format!("t: must be finite, got {t}")));
@@ -147,7 +147,7 @@ impl PyController {
 pub(crate) fn null_space<'py>(
     py: Python<'py>,
     model: PyRef<'_, PyRobotModel>,
-    q: PyReadonlyArray1<'py, f64>,
+    q: Bound<'py, PyAny>,
 ) -> PyResult<(Vector<'py>, Vector<'py>)> {
     let q = vector::<7>("q", &q)?;
     let ns = guard(|| Controller::null_space(model.inner(), &q).map_err(control_error))?;
@@ -160,8 +160,8 @@ pub(crate) fn null_space<'py>(
 pub(crate) fn solve_q_desired<'py>(
     py: Python<'py>,
     model: PyRef<'_, PyRobotModel>,
-    pose: PyReadonlyArray2<'py, f64>,
-    q_init: PyReadonlyArray1<'py, f64>,
+    pose: Bound<'py, PyAny>,
+    q_init: Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyArray1<f64>>> {
     let pose = isometry("pose", &pose)?;
     let q_init = vector::<7>("q_init", &q_init)?;
@@ -206,7 +206,7 @@ fn control_error(e: ControlError) -> PyErr {
 }
 
 /// A [w, x, y, z] quaternion argument, normalised; zero norm is an error.
-fn unit_quaternion(name: &str, a: &PyReadonlyArray1<'_, f64>) -> PyResult<UnitQuaternion<f64>> {
+fn unit_quaternion(name: &str, a: &Bound<'_, PyAny>) -> PyResult<UnitQuaternion<f64>> {
     let wxyz = vector::<4>(name, a)?;
     let quat = Quaternion::new(wxyz[0], wxyz[1], wxyz[2], wxyz[3]);
     if quat.norm() <= 1e-9 {
@@ -216,7 +216,7 @@ fn unit_quaternion(name: &str, a: &PyReadonlyArray1<'_, f64>) -> PyResult<UnitQu
 }
 
 /// A 4x4 homogeneous pose argument: a proper rotation (to 1e-6) and a last row [0, 0, 0, 1].
-fn isometry(name: &str, a: &PyReadonlyArray2<'_, f64>) -> PyResult<Isometry3<f64>> {
+fn isometry(name: &str, a: &Bound<'_, PyAny>) -> PyResult<Isometry3<f64>> {
     let m = matrix::<4, 4>(name, a)?;
     let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
     let orthonormal = (r.transpose() * r - Matrix3::identity()).amax() <= 1e-6 && r.determinant() > 0.0;

@@ -1,16 +1,64 @@
-//! numpy <-> nalgebra conversions with validation: every input array is checked for shape and
-//! finiteness, and a failure is a ValueError naming the argument.
+//! numpy <-> nalgebra conversions with validation: every input array is checked for type, shape and
+//! finiteness, and a failure names the argument: TypeError for something that is not a float64 array
+//! (a list, another dtype), ValueError for a wrong shape or a non-finite element, e.g.
+//! `q: expected a float64 array of shape (7,), got a float32 array of shape (7,)`.
 
 use nalgebra::{Matrix4, SMatrix, SVector, Vector3};
-use numpy::{PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods, ToPyArray};
+use numpy::ndarray::{Dimension, Ix1, Ix2};
+use numpy::{
+    PyArray1, PyArray2, PyArrayDescrMethods, PyReadonlyArray, PyUntypedArray, PyUntypedArrayMethods,
+    ToPyArray,
+};
+use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
 
 use crate::error::value_error;
 
+/// What `obj` is, for an error message: "a float32 array of shape (7, 1)", "a list", ...
+fn describe(obj: &Bound<'_, PyAny>) -> String {
+    match obj.cast::<PyUntypedArray>() {
+        Ok(a) => format!("a {} array of shape {}", a.dtype(), shape_text(a.shape())),
+        Err(_) => match obj.get_type().name() {
+            Ok(n) => format!("a {n}"),
+            Err(_) => "an object of unknown type".into(),
+        },
+    }
+}
+
+/// Python's spelling of a shape: (7,), (4, 4).
+fn shape_text(shape: &[usize]) -> String {
+    match shape {
+        [n] => format!("({n},)"),
+        _ => format!("({})", shape.iter().map(usize::to_string).collect::<Vec<_>>().join(", ")),
+    }
+}
+
+/// The float64 numpy array of dimension `D` in argument `name`, or an error naming it. `shape` is the
+/// expected shape as the message shows it, e.g. "(7,)" or "(k, 7)".
+pub(crate) fn float_array<'py, D: Dimension>(
+    name: &str,
+    shape: &str,
+    obj: &Bound<'py, PyAny>,
+) -> PyResult<PyReadonlyArray<'py, f64, D>> {
+    let expected = || format!("{name}: expected a float64 array of shape {shape}, got {}", describe(obj));
+    let Ok(untyped) = obj.cast::<PyUntypedArray>() else {
+        return Err(PyTypeError::new_err(expected()));
+    };
+    if !untyped.dtype().is_equiv_to(&numpy::dtype::<f64>(obj.py())) {
+        return Err(PyTypeError::new_err(expected()));
+    }
+    if D::NDIM.is_some_and(|n| n != untyped.ndim()) {
+        return Err(value_error(expected()));
+    }
+    // dtype and ndim are checked: what can still fail is numpy's borrow check (an array borrowed mutably).
+    obj.extract::<PyReadonlyArray<'py, f64, D>>().map_err(|e| value_error(format!("{name}: {e}")))
+}
+
 /// A length-N vector argument, checked: shape (N,), all finite.
-pub(crate) fn vector<const N: usize>(name: &str, a: &PyReadonlyArray1<'_, f64>) -> PyResult<SVector<f64, N>> {
+pub(crate) fn vector<const N: usize>(name: &str, obj: &Bound<'_, PyAny>) -> PyResult<SVector<f64, N>> {
+    let a = float_array::<Ix1>(name, &format!("({N},)"), obj)?;
     if a.len() != N {
-        return Err(value_error(format!("{name}: expected shape ({N},), got ({},)", a.len())));
+        return Err(value_error(format!("{name}: expected a float64 array of shape ({N},), got {}", describe(obj))));
     }
     let view = a.as_array();
     let mut out = SVector::<f64, N>::zeros();
@@ -24,18 +72,18 @@ pub(crate) fn vector<const N: usize>(name: &str, a: &PyReadonlyArray1<'_, f64>) 
 }
 
 /// A 3-vector argument.
-pub(crate) fn vector3(name: &str, a: &PyReadonlyArray1<'_, f64>) -> PyResult<Vector3<f64>> {
+pub(crate) fn vector3(name: &str, a: &Bound<'_, PyAny>) -> PyResult<Vector3<f64>> {
     vector::<3>(name, a)
 }
 
 /// An (R, C) matrix argument, checked for shape and finiteness.
 pub(crate) fn matrix<const R: usize, const C: usize>(
     name: &str,
-    a: &PyReadonlyArray2<'_, f64>,
+    obj: &Bound<'_, PyAny>,
 ) -> PyResult<SMatrix<f64, R, C>> {
-    let shape = a.shape();
-    if shape != [R, C] {
-        return Err(value_error(format!("{name}: expected shape ({R}, {C}), got ({}, {})", shape[0], shape[1])));
+    let a = float_array::<Ix2>(name, &format!("({R}, {C})"), obj)?;
+    if a.shape() != [R, C] {
+        return Err(value_error(format!("{name}: expected a float64 array of shape ({R}, {C}), got {}", describe(obj))));
     }
     let view = a.as_array();
     let mut out = SMatrix::<f64, R, C>::zeros();
@@ -52,7 +100,7 @@ pub(crate) fn matrix<const R: usize, const C: usize>(
 }
 
 /// A (k, COLS) array of rows (k may be 0), checked; returned row-major as a Vec of rows.
-pub(crate) fn rows<const COLS: usize>(name: &str, a: &PyReadonlyArray2<'_, f64>) -> PyResult<Vec<[f64; COLS]>> {
+pub(crate) fn rows<const COLS: usize>(name: &str, a: &Bound<'_, PyAny>) -> PyResult<Vec<[f64; COLS]>> {
     let mut out = Vec::new();
     rows_into(name, a, &mut out)?;
     Ok(out)
@@ -61,12 +109,13 @@ pub(crate) fn rows<const COLS: usize>(name: &str, a: &PyReadonlyArray2<'_, f64>)
 /// Fills `out` (len = rows read) from a (k, COLS) array without allocating when `out` has capacity.
 pub(crate) fn rows_into<const COLS: usize>(
     name: &str,
-    a: &PyReadonlyArray2<'_, f64>,
+    obj: &Bound<'_, PyAny>,
     out: &mut Vec<[f64; COLS]>,
 ) -> PyResult<()> {
+    let a = float_array::<Ix2>(name, &format!("(k, {COLS})"), obj)?;
     let shape = a.shape();
     if shape[1] != COLS {
-        return Err(value_error(format!("{name}: expected shape (k, {COLS}), got ({}, {})", shape[0], shape[1])));
+        return Err(value_error(format!("{name}: expected a float64 array of shape (k, {COLS}), got {}", describe(obj))));
     }
     let view = a.as_array();
     out.clear();

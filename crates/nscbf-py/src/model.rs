@@ -5,7 +5,7 @@ use std::path::Path;
 use std::sync::{Arc, Mutex};
 
 use nalgebra::Vector3;
-use numpy::{PyArray1, PyArray2, PyArray3, PyReadonlyArray1, ToPyArray};
+use numpy::{PyArray1, PyArray2, PyArray3, ToPyArray};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
@@ -143,7 +143,7 @@ impl PyRobotModel {
     fn pose<'py>(
         &self,
         py: Python<'py>,
-        q: PyReadonlyArray1<'_, f64>,
+        q: Bound<'_, PyAny>,
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let q = vector::<7>("q", &q)?;
         Ok(to_py_matrix(
@@ -156,7 +156,7 @@ impl PyRobotModel {
     fn frame_pose<'py>(
         &self,
         py: Python<'py>,
-        q: PyReadonlyArray1<'_, f64>,
+        q: Bound<'_, PyAny>,
         frame: &str,
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let (q, f) = (vector::<7>("q", &q)?, self.frame(frame)?);
@@ -170,7 +170,7 @@ impl PyRobotModel {
     fn link_poses<'py>(
         &self,
         py: Python<'py>,
-        q: PyReadonlyArray1<'_, f64>,
+        q: Bound<'_, PyAny>,
     ) -> PyResult<Bound<'py, PyArray3<f64>>> {
         let q = vector::<7>("q", &q)?;
         let poses: Vec<_> = self.with_data(&q, None, |_, d| {
@@ -186,7 +186,7 @@ impl PyRobotModel {
     fn jacobian<'py>(
         &self,
         py: Python<'py>,
-        q: PyReadonlyArray1<'_, f64>,
+        q: Bound<'_, PyAny>,
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let q = vector::<7>("q", &q)?;
         Ok(to_py_matrix(
@@ -199,7 +199,7 @@ impl PyRobotModel {
     fn frame_jacobian<'py>(
         &self,
         py: Python<'py>,
-        q: PyReadonlyArray1<'_, f64>,
+        q: Bound<'_, PyAny>,
         frame: &str,
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let (q, f) = (vector::<7>("q", &q)?, self.frame(frame)?);
@@ -212,9 +212,9 @@ impl PyRobotModel {
     fn point_jacobian<'py>(
         &self,
         py: Python<'py>,
-        q: PyReadonlyArray1<'_, f64>,
+        q: Bound<'_, PyAny>,
         frame: &str,
-        point: PyReadonlyArray1<'_, f64>,
+        point: Bound<'_, PyAny>,
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let (q, f, p) = (
             vector::<7>("q", &q)?,
@@ -230,8 +230,8 @@ impl PyRobotModel {
     fn jdot_qd<'py>(
         &self,
         py: Python<'py>,
-        q: PyReadonlyArray1<'_, f64>,
-        qd: PyReadonlyArray1<'_, f64>,
+        q: Bound<'_, PyAny>,
+        qd: Bound<'_, PyAny>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let (q, qd) = (vector::<7>("q", &q)?, vector::<7>("qd", &qd)?);
         Ok(to_py_vector(
@@ -244,10 +244,10 @@ impl PyRobotModel {
     fn point_jdot_qd<'py>(
         &self,
         py: Python<'py>,
-        q: PyReadonlyArray1<'_, f64>,
-        qd: PyReadonlyArray1<'_, f64>,
+        q: Bound<'_, PyAny>,
+        qd: Bound<'_, PyAny>,
         frame: &str,
-        point: PyReadonlyArray1<'_, f64>,
+        point: Bound<'_, PyAny>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let (q, qd) = (vector::<7>("q", &q)?, vector::<7>("qd", &qd)?);
         let (f, p): (usize, Vector3<f64>) = (self.frame(frame)?, vector3("point", &point)?);
@@ -261,7 +261,7 @@ impl PyRobotModel {
     fn mass_matrix<'py>(
         &self,
         py: Python<'py>,
-        q: PyReadonlyArray1<'_, f64>,
+        q: Bound<'_, PyAny>,
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let q = vector::<7>("q", &q)?;
         Ok(to_py_matrix(
@@ -274,8 +274,8 @@ impl PyRobotModel {
     fn coriolis_matrix<'py>(
         &self,
         py: Python<'py>,
-        q: PyReadonlyArray1<'_, f64>,
-        qd: PyReadonlyArray1<'_, f64>,
+        q: Bound<'_, PyAny>,
+        qd: Bound<'_, PyAny>,
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let (q, qd) = (vector::<7>("q", &q)?, vector::<7>("qd", &qd)?);
         Ok(to_py_matrix(
@@ -288,7 +288,7 @@ impl PyRobotModel {
     fn gravity<'py>(
         &self,
         py: Python<'py>,
-        q: PyReadonlyArray1<'_, f64>,
+        q: Bound<'_, PyAny>,
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let q = vector::<7>("q", &q)?;
         Ok(to_py_vector(

@@ -5,7 +5,6 @@ use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
-use numpy::{PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::exceptions::PyOSError;
 use pyo3::prelude::*;
 
@@ -130,11 +129,11 @@ impl PyRecorder {
         &mut self,
         t: f64,
         controller: PyRef<'_, PyController>,
-        q: PyReadonlyArray1<'_, f64>,
-        qd: PyReadonlyArray1<'_, f64>,
-        obstacles: PyReadonlyArray2<'_, f64>,
-        ref_position: PyReadonlyArray1<'_, f64>,
-        ref_quat: PyReadonlyArray1<'_, f64>,
+        q: Bound<'_, PyAny>,
+        qd: Bound<'_, PyAny>,
+        obstacles: Bound<'_, PyAny>,
+        ref_position: Bound<'_, PyAny>,
+        ref_quat: Bound<'_, PyAny>,
         visuals: bool,
     ) -> PyResult<()> {
         let q = vector::<7>("q", &q)?;

@@ -3,7 +3,7 @@
 
 use nalgebra::Vector3;
 use numpy::ndarray::{Array1, Array2, Array3, Array4};
-use numpy::{PyReadonlyArray1, PyReadonlyArray2, ToPyArray};
+use numpy::ToPyArray;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
@@ -22,8 +22,8 @@ use crate::model::PyRobotModel;
 fn capsule_distances<'py>(
     py: Python<'py>,
     model: PyRef<'_, PyRobotModel>,
-    q: PyReadonlyArray1<'py, f64>,
-    points: PyReadonlyArray2<'py, f64>,
+    q: Bound<'py, PyAny>,
+    points: Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let q = vector::<7>("q", &q)?;
     let points = rows::<3>("points", &points)?;
@@ -86,9 +86,9 @@ fn safety_settings(py: Python<'_>, settings: Option<&Bound<'_, PyDict>>) -> PyRe
 fn barrier_rows_at<'py>(
     py: Python<'py>,
     model: PyRef<'_, PyRobotModel>,
-    q: PyReadonlyArray1<'py, f64>,
-    qd: PyReadonlyArray1<'py, f64>,
-    obstacles: PyReadonlyArray2<'py, f64>,
+    q: Bound<'py, PyAny>,
+    qd: Bound<'py, PyAny>,
+    obstacles: Bound<'py, PyAny>,
     settings: Option<&Bound<'py, PyDict>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let q = vector::<7>("q", &q)?;
@@ -163,14 +163,14 @@ fn rows_dict<'py>(py: Python<'py>, rows: &[BarrierRow]) -> PyResult<Bound<'py, P
 #[pyfunction]
 #[pyo3(signature = (a, b, beta = 1.0, lo = None, hi = None))]
 fn solve_qp_instance<'py>(
-    a: PyReadonlyArray2<'py, f64>,
-    b: PyReadonlyArray1<'py, f64>,
+    a: Bound<'py, PyAny>,
+    b: Bound<'py, PyAny>,
     beta: f64,
-    lo: Option<PyReadonlyArray1<'py, f64>>,
-    hi: Option<PyReadonlyArray1<'py, f64>>,
+    lo: Option<Bound<'py, PyAny>>,
+    hi: Option<Bound<'py, PyAny>>,
 ) -> PyResult<(String, [f64; 2])> {
     let a = rows::<2>("a", &a)?;
-    let bv: Vec<f64> = b.as_array().iter().copied().collect();
+    let bv: Vec<f64> = crate::convert::float_array::<numpy::ndarray::Ix1>("b", "(k,)", &b)?.as_array().iter().copied().collect();
     if bv.len() != a.len() || bv.iter().any(|x| !x.is_finite()) {
         return Err(value_error(format!("b: expected {} finite values, got {}", a.len(), bv.len())));
     }
