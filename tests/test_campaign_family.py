@@ -55,17 +55,18 @@ def test_every_sampled_episode_is_a_valid_scenario_file(assembly: fam.Family, tm
         q0 = np.asarray(sc.robot.q0)
         assert np.all(q0 >= q_min + 0.1 - 1e-12) and np.all(q0 <= q_max - 0.1 + 1e-12)  # margin
         # the task: tool down, inside the work box, reachable (the controller's own IK reaches each pose)
-        for w in sc.task:
+        q = q0
+        for w in sc.task:  # chained from the start posture, as the robot will go
             assert 0.35 <= w.position[0] <= 0.65 and -0.25 <= w.position[1] <= 0.25 and 0.15 <= w.position[2] <= 0.40
             pose = np.eye(4)
             pose[:3, :3] = fam._rpy_matrix((math.pi, 0.0, 0.0))
             pose[:3, 3] = w.position
-            q = nscbf._native.solve_q_desired(model, pose, q0)
+            q = nscbf._native.solve_q_desired(model, pose, q)
             assert np.linalg.norm(np.asarray(model.pose(q))[:3, 3] - w.position) < 1e-3
         # the head: above the table, leaves by duration - leave_by, starts clear of the robot
         hw = sc.head.waypoints
         assert all(p.position[2] > sc.head.contact_radius for p in hw)
-        assert hw[-1].t <= sc.duration - 1.5 + 1e-9
+        assert hw[-1].t <= sc.duration - 2.0 + 1e-9
         d0 = np.asarray(nscbf.capsule_distances(model, q0, np.array([hw[0].position]))["d"])[:, 0]
         assert np.all(d0 > 0.2)
         assert smp.params["head.approaches"] in (1, 2)
@@ -89,11 +90,14 @@ def test_head_approach_reaches_its_lean_point_at_the_sampled_speed(assembly: fam
         want = r + sc.head.radius - smp.params["head.a[0].lean_depth"]
         wp = np.array([w.position for w in sc.head.waypoints])
         d_wp = np.asarray(nscbf.capsule_distances(model, np.asarray(sc.robot.q0), wp)["d"])[link]
-        assert np.min(np.abs(d_wp - want)) < 1e-6  # a lean point at D_s - lean_depth from the link
+        lean = int(np.argmin(np.abs(d_wp - want)))
+        assert abs(d_wp[lean] - want) < 1e-6  # a lean point at D_s - lean_depth from the link
+        t_a, t_lean = sc.head.waypoints[lean - 1].t, sc.head.waypoints[lean].t
         speed = np.linalg.norm(ref.linear_velocity, axis=1)
+        approach = (ref.t >= t_a) & (ref.t <= t_lean)
+        assert speed[approach].max() == pytest.approx(smp.params["head.a[0].peak_speed"], rel=0.01)
         if smp.params["head.approaches"] == 1:
             assert d[link].min() == pytest.approx(want, abs=1e-3)  # and nothing closer on the way
-            assert speed.max() == pytest.approx(smp.params["head.a[0].peak_speed"], rel=0.01)
 
 
 def test_distributions_map_u_by_their_inverse_cdf() -> None:

@@ -75,8 +75,20 @@ def add_campaign_parser(sub: Any) -> None:
         add(csub)
 
 
-#: further `campaign` subcommands (report, search), each adds its own subparser
-EXTRA_SUBCOMMANDS: list[Any] = []
+def _add_report(csub: Any) -> None:
+    from nscbf.campaign.report import add_report_parser
+
+    add_report_parser(csub)
+
+
+def _add_search(csub: Any) -> None:
+    from nscbf.campaign.search import add_search_parser
+
+    add_search_parser(csub)
+
+
+#: further `campaign` subcommands, each adds its own subparser
+EXTRA_SUBCOMMANDS: list[Any] = [_add_report, _add_search]
 
 
 def _cmd_sample(args: argparse.Namespace) -> int:
@@ -106,7 +118,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.ray_cpus is not None and args.ray != "local":
         raise ScenarioError("--ray-cpus: only with --ray local")
     variants = parse_variants(args.variants)
-    res = run_campaign(args.family, args.episodes, variants, args.out, workers=args.workers or args.ray_cpus,
+    res = run_campaign(args.family, args.episodes, variants, args.out, workers=args.workers if args.workers is not None else args.ray_cpus,
                        ray=args.ray, record=args.record, progress=not args.quiet)
     print(f"{res['rows']} rows in {res['path']} ({res['ran']} of {res['total']} episodes run now, "
           f"{res['wall_s']:.1f} s, {res['failed']} failed rows)")

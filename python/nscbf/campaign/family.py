@@ -1,8 +1,8 @@
 """Family files: a base scenario plus distributions and domain generators; episode i of a family is an
 ordinary scenario dict, validated by nscbf.scenario like any scenario file (docs/campaigns.md).
 
-Every random number of episode i is a uniform u in [0, 1) drawn from np.random.default_rng([seed, i])
-in a fixed order (never global state) and mapped through a distribution's inverse CDF, so that episode
+Every random number of episode i is a uniform u in [0, 1) drawn from np.random.default_rng([seed, i,
+stage]) in a fixed order (never global state) and mapped through a distribution's inverse CDF, so that episode
 i depends only on (family file, its seed, i). The same mapping lets the search (nscbf.campaign.search)
 set the continuous u's itself: a `Draws` source takes a vector of u's by name and keeps the discrete
 draws of a reference episode.
@@ -124,15 +124,23 @@ def parse_dist(value: Any, key: str, err: Callable[[str, str], ScenarioError], *
 
 
 class Draws:
-    """The source of every u of one episode: rng.random() in call order (reproducible from [seed, i]).
-    `fixed` replaces the u of the named continuous draws (the search); a retry after a rejection draws
-    under another name (`attempt`), so only the first attempt is steered."""
+    """The source of every u of one episode: one stream per stage (params, start, task, head), each
+    np.random.default_rng([seed, i, stage]), drawn in call order, so that a retry in one stage does not
+    shift the draws of the next. `fixed` replaces the u of the named continuous draws (the search); a
+    retry after a rejection draws under another name (`attempt`), so only the first attempt is steered."""
 
-    def __init__(self, rng: np.random.Generator, fixed: Mapping[str, float] | None = None) -> None:
-        self.rng = rng
+    STAGES = ("params", "start", "task", "head")
+
+    def __init__(self, seed: int, index: int, fixed: Mapping[str, float] | None = None) -> None:
+        self.seed, self.index = seed, index
+        self.rng = self.stage("params")
         self.fixed = dict(fixed or {})
         self.attempt = 0
         self.continuous: dict[str, float] = {}  # name -> u of the continuous draws made (first attempt)
+
+    def stage(self, name: str) -> np.random.Generator:
+        self.rng = np.random.default_rng([self.seed, self.index, self.STAGES.index(name)])
+        return self.rng
 
     def draw(self, name: str, dist: Dist) -> Any:
         u = float(self.rng.random())  # always consumed: discrete draws stay those of episode i
@@ -186,6 +194,7 @@ class HeadGen:
     gap: Dist  # s between approaches
     along: Dist  # where along the link's segment (0 .. 1) the approach aims
     transit_speed: float  # m/s between approaches (around the robot)
+    retreat_speed: float  # m/s: the least peak speed of a retreat
     park_radius: float  # m from the base axis that transits keep
     leave_by: float  # s before the end by which the head has left
     max_tries: int
@@ -333,7 +342,7 @@ def sample(family: Family, index: int, fixed: Mapping[str, float] | None = None)
     ScenarioError when a generator exhausts its tries or the result is not a valid scenario."""
     if index < 0:
         raise ScenarioError(f"--index: must be >= 0, got {index}")
-    draws = Draws(np.random.default_rng([family.seed, index]), fixed)
+    draws = Draws(family.seed, index, fixed)
     doc = _with_identity(copy.deepcopy(family.base), family.name, index)
     doc["scenario"]["seed"] = int(np.random.SeedSequence([family.seed, index]).generate_state(1, np.uint64)[0] >> 1)
     params: dict[str, Any] = {}
@@ -348,20 +357,26 @@ def sample(family: Family, index: int, fixed: Mapping[str, float] | None = None)
     duration = base_sc.duration
     q0 = np.asarray(base_sc.robot.q0, dtype=float)
     if family.start is not None:
+        draws.stage("start")
         q0, rejections["start"] = _retry(draws, family.start.max_tries, "start", where,
                                          lambda: _sample_start(family.start, model, draws))
         doc["robot"]["q0"] = [float(x) for x in q0]
         params.update({f"q0[{j}]": float(x) for j, x in enumerate(q0)})
     if family.task is not None:
+        draws.stage("task")
+        # counts are drawn once, outside the retries, so that rejections do not bias them
+        n_task = int(draws.draw("task.count", family.task.count))
         wps, rejections["task"] = _retry(draws, family.task.max_tries, "task", where,
-                                         lambda: _sample_task(family.task, model, q0, duration, draws))
+                                         lambda: _sample_task(family.task, model, q0, duration, n_task, draws))
         doc["task"]["waypoints"] = wps
         params["task.waypoints"] = len(wps)
     if family.head is not None:
         r_o = base_sc.head.radius
+        draws.stage("head")
+        n_head = int(draws.draw("head.count", family.head.count))
         (wps, info), rejections["head"] = _retry(
             draws, family.head.max_tries, "head", where,
-            lambda: _sample_head(family.head, model, q0, duration, r_o, base_sc.head.contact_radius, draws))
+            lambda: _sample_head(family.head, model, q0, duration, r_o, base_sc.head.contact_radius, n_head, draws))
         doc["head"]["waypoints"] = wps
         params.update(info)
     text = tomli_w.dumps(doc)
@@ -414,9 +429,9 @@ def _posture_ok(model: Any, q: np.ndarray, table_clearance: float, min_manipulab
     return math.sqrt(max(np.linalg.det(J @ J.T), 0.0)) >= min_manipulability
 
 
-def _sample_task(g: TaskGen, model: Any, q0: np.ndarray, duration: float, draws: Draws) -> list[dict] | None:
+def _sample_task(g: TaskGen, model: Any, q0: np.ndarray, duration: float, n: int,
+                 draws: Draws) -> list[dict] | None:
     n_max = int(g.count.upper())
-    n = int(draws.draw("task.count", g.count))
     t_prev = float(draws.draw("task.start", g.start))
     speed = float(draws.draw("task.peak_speed", g.peak_speed))
     pose0 = np.asarray(model.pose(q0))
@@ -465,14 +480,13 @@ def _reach(model: Any, pose: np.ndarray, q_init: np.ndarray) -> np.ndarray | Non
 
 
 def _sample_head(g: HeadGen, model: Any, q0: np.ndarray, duration: float, r_o: float, r_contact: float,
-                 draws: Draws) -> tuple[list[dict], dict[str, Any]] | None:
+                 n: int, draws: Draws) -> tuple[list[dict], dict[str, Any]] | None:
     import nscbf
 
     caps = {c["link"]: c for c in model.capsules()}
     poses = np.asarray(model.link_poses(q0))
     names = list(model.link_names)
     n_max = int(g.count.upper())
-    n = int(draws.draw("head.count", g.count))
     t = float(draws.draw("head.start", g.start))
     slots = []
     for k in range(n_max):
@@ -524,7 +538,7 @@ def _sample_head(g: HeadGen, model: Any, q0: np.ndarray, duration: float, r_o: f
         if s["dwell"] > 0:
             t += s["dwell"]
             points.append((t, lean))
-        t += t_in
+        t += 1.875 * s["travel"] / max(s["peak_speed"], g.retreat_speed)  # people step back briskly
         points.append((t, start))
         info.update({f"head.a[{k}].{key}": s[key] for key in ("link", "side", "peak_speed", "lean_depth", "dwell",
                                                                "travel")})
@@ -617,7 +631,8 @@ def _task_gen(v: Any, err: Callable[[str, str], ScenarioError]) -> TaskGen:
 def _head_gen(v: Any, model: Any, err: Callable[[str, str], ScenarioError]) -> HeadGen:
     k = "generate.head"
     _keys(v, k, set(), {"links", "sides", "jitter", "approaches", "start", "peak_speed", "travel", "lean_depth",
-                        "dwell", "gap", "along", "transit_speed", "park_radius", "leave_by", "max_tries"}, err)
+                        "dwell", "gap", "along", "transit_speed", "retreat_speed", "park_radius", "leave_by",
+                        "max_tries"}, err)
     links_all = tuple(c["link"] for c in model.capsules())
     links = _names(v.get("links", "all"), f"{k}.links", links_all, err)
     sides = _names(v.get("sides", "all"), f"{k}.sides", tuple(SIDES), err)
@@ -635,6 +650,7 @@ def _head_gen(v: Any, model: Any, err: Callable[[str, str], ScenarioError]) -> H
     return HeadGen(links, sides, _number(v.get("jitter", 0.3), f"{k}.jitter", err, ge=0.0), count, d["start"],
                    d["peak_speed"], d["travel"], d["lean_depth"], d["dwell"], d["gap"], d["along"],
                    _number(v.get("transit_speed", 1.0), f"{k}.transit_speed", err, gt=0.0),
+                   _number(v.get("retreat_speed", 0.0), f"{k}.retreat_speed", err, ge=0.0),
                    _number(v.get("park_radius", 0.9), f"{k}.park_radius", err, gt=0.0),
                    _number(v.get("leave_by", 0.0), f"{k}.leave_by", err, ge=0.0), _tries(v, k, err))
 

@@ -27,7 +27,7 @@ RATES: dict[str, tuple[str, Callable[[Mapping[str, Any]], bool]]] = {
     "h_min_negative": ("true h_min < 0 (inside the protective distance at the braking limit)",
                        lambda m: m["h_min"] < 0),
     "contact": ("a head-robot contact in MuJoCo", lambda m: m["contacts"] > 0),
-    "joint_speed_violation": ("some |qd_i| > qd_max,i",
+    "joint_speed_violation": ("a joint faster than its limit qd_max",
                               lambda m: m["qd_limit_ratio_max"] > INVARIANT_LIMITS["qd_limit_ratio_max"]),
     "tip_speed_violation": ("tip speed > 1.7 m/s", lambda m: m["tip_speed_max_m_s"] > INVARIANT_LIMITS["tip_speed_max_m_s"]),
     "stiffness_unrestored": (f"k_n + dk_n < {RESTORED_RATIO} k_n at the end", _unrestored),
