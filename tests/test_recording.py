@@ -1,6 +1,6 @@
-"""The MCAP recording, decoded with the PyPI `mcap` reader, `mcap_protobuf` and `foxglove-schemas-protobuf`
-(independent of the Rust writer): channels, schemas, times, frames, scene geometry, colours, metadata, and
-a killed run. The controller is stepped open loop along a scripted joint motion with a head approaching
+"""The MCAP recording, decoded with the PyPI `mcap` reader and the `protobuf` runtime from the descriptors
+stored in the file (independent of the Rust writer): every schema against the rules of Foxglove's readers,
+channels, times, frames, scene geometry, colours, metadata, and a killed run. The controller is stepped open loop along a scripted joint motion with a head approaching
 the elbow, so that every signal moves."""
 
 import json
@@ -21,6 +21,8 @@ from mcap_protobuf.decoder import DecoderFactory
 
 import nscbf
 
+import foxglove_rules
+
 DT = 1e-3
 TICKS = 150
 VISUAL_EVERY = 10
@@ -29,11 +31,9 @@ METADATA = {
     "scenario": {"file": "scenarios/x.toml", "name": "x", "toml": "[task]\nduration = 0.15\n", "seed": "3"},
     "run": {"variant": "ns_qp", "nscbf": nscbf.__version__},
 }
-PROTOBUF_TOPICS = {"/tf": "foxglove.FrameTransforms", "/scene": "foxglove.SceneUpdate", "/log": "foxglove.Log"}
-JSON_TOPICS = {"/joint_states": "nscbf.JointStates", "/controller": "nscbf.NominalTelemetry",
-               "/safety": "nscbf.SafetyTelemetry", "/truth": "nscbf.Truth"}
-TRUTH_SCHEMA = {"type": "object", "properties": {"t": {"type": "number"}, "k": {"type": "integer"}},
-                "required": ["t", "k"], "additionalProperties": False}
+PROTOBUF_TOPICS = {"/tf": "foxglove.FrameTransforms", "/scene": "foxglove.SceneUpdate", "/log": "foxglove.Log",
+                   "/joint_states": "foxglove.JointStates", "/controller": "nscbf.NominalTelemetry",
+                   "/safety": "nscbf.SafetyTelemetry", "/truth": "nscbf.Truth"}
 
 
 def ns(t: float) -> int:
@@ -87,62 +87,6 @@ def documented_color(h: float) -> tuple[float, float, float, float]:
     return (1.0 - s, 1.0 - 0.2 * s, 0.0, 1.0)
 
 
-# A JSON Schema checker for the keywords our schemas use; any other keyword fails the test, so that nothing
-# is silently unchecked (the `jsonschema` package is not a dependency).
-KNOWN = {"$schema", "title", "description", "type", "$defs", "$ref", "properties", "required",
-         "additionalProperties", "items", "minItems", "maxItems", "enum", "minimum"}
-TYPES = {
-    "number": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
-    "integer": lambda v: isinstance(v, int) and not isinstance(v, bool),
-    "boolean": lambda v: isinstance(v, bool),
-    "string": lambda v: isinstance(v, str),
-    "array": lambda v: isinstance(v, list),
-    "object": lambda v: isinstance(v, dict),
-    "null": lambda v: v is None,
-}
-
-
-def validate(value, schema: dict, root: dict, path: str = "$") -> None:
-    unknown = set(schema) - KNOWN
-    assert not unknown, f"{path}: schema keywords the checker does not know: {unknown}"
-    if "$ref" in schema:
-        ref = schema["$ref"]
-        assert ref.startswith("#/$defs/"), ref
-        validate(value, root["$defs"][ref.removeprefix("#/$defs/")], root, path)
-    if "type" in schema:
-        types = schema["type"] if isinstance(schema["type"], list) else [schema["type"]]
-        assert any(TYPES[t](value) for t in types), f"{path}: {value!r} is not {types}"
-    if "enum" in schema:
-        assert value in schema["enum"], f"{path}: {value!r} not in {schema['enum']}"
-    if "minimum" in schema and TYPES["number"](value):
-        assert value >= schema["minimum"], f"{path}: {value} < {schema['minimum']}"
-    if isinstance(value, list):
-        assert len(value) >= schema.get("minItems", 0), f"{path}: too short"
-        assert len(value) <= schema.get("maxItems", len(value)), f"{path}: too long"
-        for i, v in enumerate(value):
-            if "items" in schema:
-                validate(v, schema["items"], root, f"{path}[{i}]")
-    if isinstance(value, dict):
-        props = schema.get("properties", {})
-        missing = set(schema.get("required", [])) - set(value)
-        assert not missing, f"{path}: missing {missing}"
-        if schema.get("additionalProperties") is False:
-            extra = set(value) - set(props)
-            assert not extra, f"{path}: keys not in the schema: {extra}"
-        for k, v in value.items():
-            if k in props:
-                validate(v, props[k], root, f"{path}.{k}")
-
-
-def test_the_checker_rejects_what_it_should():
-    schema = {"type": "object", "properties": {"a": {"type": "array", "items": {"type": "number"}, "minItems": 2}},
-              "required": ["a"], "additionalProperties": False}
-    validate({"a": [1.0, 2]}, schema, schema)
-    for bad in [{"a": [1.0]}, {"a": [1.0, "x"]}, {"a": [1.0, 2.0], "b": 1}, {}, {"a": [True, 1.0]}]:
-        with pytest.raises(AssertionError):
-            validate(bad, schema, schema)
-
-
 @pytest.fixture(scope="module")
 def episode(model, tmp_path_factory):
     """Records TICKS ticks and returns what was fed in, per tick, beside the file's path."""
@@ -155,10 +99,10 @@ def episode(model, tmp_path_factory):
     head_start = elbow + np.array([0.6, 0.3, 0.1])
     # The head ends a tenth of the way out, inside the safety margins: h takes both signs.
     head_vel = (elbow - head_start) / (TICKS * DT) * 0.9
-    fed = {"q": [], "qd": [], "tau": [], "head": [], "telemetry": []}
+    fed = {"q": [], "qd": [], "tau": [], "head": [], "truth": [], "telemetry": []}
     controller.reset(q0)
+    n_links = len(model.capsules())
     with nscbf.Recorder(str(path), model, METADATA) as rec:
-        rec.register_json_channel("/truth", "nscbf.Truth", json.dumps(TRUTH_SCHEMA))
         rec.log(0.0, "info", "episode start")
         for k in range(TICKS):
             t = k * DT
@@ -169,10 +113,14 @@ def episode(model, tmp_path_factory):
             obstacles = np.array([[*head, *head_vel, HEAD_RADIUS]])
             tau = controller.step(t, q, qd, ref_pos, ref_quat, np.zeros(3), np.zeros(3), obstacles)
             rec.record_tick(t, controller, q, qd, obstacles, ref_pos, ref_quat, k % VISUAL_EVERY == 0)
-            rec.log_json("/truth", t, json.dumps({"t": t, "k": k}))
+            truth = {"surface": np.linspace(-0.1, 0.6, n_links) + t, "centre": np.linspace(0.2, 0.9, n_links) + t,
+                     "closing": -np.linspace(0.1, 0.3, n_links) * k, "h": np.linspace(-1, 1, n_links) * t}
+            truth["h"][0] = np.nan  # a value that does not exist this tick
+            rec.record_truth(t, truth["surface"], truth["centre"], truth["closing"], truth["h"], k % 3, q[:3] + 1,
+                             np.array([1.0, 0, 0, 0]), ref_pos, ref_quat)
             if k == TICKS // 2:
                 rec.log(t, "warning", "half way")
-            for key, v in (("q", q), ("qd", qd), ("tau", tau.copy()), ("head", head)):
+            for key, v in (("q", q), ("qd", qd), ("tau", tau.copy()), ("head", head), ("truth", truth)):
                 fed[key].append(v)
             fed["telemetry"].append(controller.telemetry())
         rec.log((TICKS - 1) * DT, "info", "episode end")
@@ -201,13 +149,10 @@ def read_all(path):
 def test_every_channel_is_present_with_its_schema_and_message_count(episode):
     path, _, _, _ = episode
     topics = read_all(path)
-    assert set(topics) == set(PROTOBUF_TOPICS) | set(JSON_TOPICS)
+    assert set(topics) == set(PROTOBUF_TOPICS)
     for topic, name in PROTOBUF_TOPICS.items():
         schema, channel = topics[topic][0][:2]
         assert (channel.message_encoding, schema.encoding, schema.name) == ("protobuf", "protobuf", name)
-    for topic, name in JSON_TOPICS.items():
-        schema, channel = topics[topic][0][:2]
-        assert (channel.message_encoding, schema.encoding, schema.name) == ("json", "jsonschema", name)
     for topic in ("/joint_states", "/controller", "/safety", "/truth"):
         assert len(topics[topic]) == TICKS, topic
     for topic in ("/tf", "/scene"):
@@ -229,12 +174,8 @@ def test_log_times_are_the_simulation_times_and_equal_the_message_timestamps(epi
                 stamps = {tr.timestamp.ToNanoseconds() for tr in decoded.transforms}
             elif topic == "/scene":
                 stamps = {e.timestamp.ToNanoseconds() for e in decoded.entities}
-            elif topic == "/log":
+            else:  # /log, /joint_states and the nscbf messages
                 stamps = {decoded.timestamp.ToNanoseconds()}
-            elif topic == "/joint_states":
-                continue
-            else:
-                stamps = {ns(json.loads(message.data)["t"])}
             assert stamps == {message.log_time}, topic
     for k, (_, _, message, _) in enumerate(topics["/joint_states"]):
         assert message.log_time == ns(k * DT)
@@ -242,35 +183,92 @@ def test_log_times_are_the_simulation_times_and_equal_the_message_timestamps(epi
         assert message.log_time == ns(j * VISUAL_EVERY * DT)
 
 
-def test_json_messages_validate_against_the_schemas_stored_in_the_file(episode):
+def test_every_schema_passes_foxglove_rules_and_every_message_decodes_whole(episode):
+    """Each channel's schema alone (as Foxglove loads it) decodes every message, with no byte unread: the
+    message re-encodes to exactly the bytes in the file."""
     path, _, _, _ = episode
-    for topic, items in read_all(path).items():
-        if topic not in JSON_TOPICS:
-            continue
-        schema = json.loads(items[0][0].data)
-        for _, _, message, _ in items:
-            validate(json.loads(message.data), schema, schema, topic)
+    assert_foxglove_readable(path)
 
 
-def test_json_messages_carry_what_the_controller_computed(episode, model):
+def assert_foxglove_readable(path) -> dict[str, int]:
+    """Checks every schema of the file against foxglove_rules and decodes every message with it; returns
+    the message count per topic."""
+    counts: dict[str, int] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        classes = {}
+        for sid, schema in reader.get_summary().schemas.items():
+            if schema.encoding == "protobuf":
+                classes[sid] = foxglove_rules.protobuf_message_class(schema.name, schema.data)
+            else:
+                assert schema.encoding == "jsonschema", (schema.name, schema.encoding)
+                assert foxglove_rules.json_schema_problems(json.loads(schema.data)) == [], schema.name
+                classes[sid] = None
+        for schema, channel, message in reader.iter_messages():
+            if classes[schema.id] is None:
+                assert isinstance(json.loads(message.data), dict), channel.topic
+            else:
+                decoded = classes[schema.id].FromString(message.data)
+                assert decoded.SerializeToString() == message.data, channel.topic
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    return counts
+
+
+def test_the_rules_checker_rejects_what_foxglove_rejects():
+    good = {"type": "object", "properties": {
+        "a": {"type": "number"}, "b": {"type": "array", "items": {"type": "object", "properties": {
+            "name": {"type": "string"}, "h": {"type": "number"}}}}}}
+    assert foxglove_rules.json_schema_problems(good) == []
+    bad = [{"type": "object"},  # no properties
+           {"type": "object", "properties": {"h": {"type": ["number", "null"]}}},
+           {"type": "object", "properties": {"h": {"$ref": "#/$defs/x"}}},
+           {"type": "object", "properties": {"rho": {"type": "array", "items": {"type": "array", "items": {}}}}},
+           {"type": "object", "properties": {"x": {"type": "null"}}}]
+    for schema in bad:
+        assert foxglove_rules.json_schema_problems(schema), schema
+    from google.protobuf import descriptor_pb2
+    lonely = descriptor_pb2.FileDescriptorSet()
+    lonely.file.add(name="x.proto", package="x", dependency=["google/protobuf/timestamp.proto"])
+    with pytest.raises(Exception):  # an import that is not in the set
+        foxglove_rules.protobuf_message_class("x.X", lonely.SerializeToString())
+
+
+def test_messages_carry_what_the_controller_computed(episode, model):
     path, fed, _, _ = episode
     topics = read_all(path)
+    links = [c["link"] for c in model.capsules()]
+
+    def f32(v):  # plot-only fields are single precision
+        return float(np.float32(v))
+
     for k in range(TICKS):
-        js = json.loads(topics["/joint_states"][k][2].data)
-        assert js["name"] == model.joint_names
-        # JSON numbers round-trip f64 exactly (shortest repr), so equality is exact.
-        assert js["position"] == fed["q"][k].tolist()
-        assert js["velocity"] == fed["qd"][k].tolist()
-        assert js["effort"] == fed["tau"][k].tolist()
-        c = json.loads(topics["/controller"][k][2].data)
-        assert c["tau"] == fed["tau"][k].tolist()
+        js = topics["/joint_states"][k][3]
+        assert [j.name for j in js.joints] == model.joint_names
+        # doubles: exact
+        assert [j.position for j in js.joints] == fed["q"][k].tolist()
+        assert [j.velocity for j in js.joints] == fed["qd"][k].tolist()
+        assert [j.effort for j in js.joints] == fed["tau"][k].tolist()
         tel = fed["telemetry"][k]
+        c = topics["/controller"][k][3]
         for key in ("q_mid_dist", "z_dq", "v_n", "k_n", "d_n"):
-            assert c[key] == float(tel[key]), key
-        s = json.loads(topics["/safety"][k][2].data)
-        assert len(s["h"]) == len(model.capsules())
-        assert s["h_min"] == float(tel["h_min"])
-        assert json.loads(topics["/truth"][k][2].data) == {"t": k * DT, "k": k}
+            assert getattr(c, key) == f32(tel[key]), key
+        assert list(c.tau_task) == [f32(v) for v in tel["tau_task"]]
+        assert c.torque_saturated == tel["torque_saturated"] and c.rate_limited == tel["rate_limited"]
+        s = topics["/safety"][k][3]
+        assert [link.name for link in s.links] == links
+        np.testing.assert_array_equal([link.h for link in s.links], np.float32(tel["h"]))
+        np.testing.assert_array_equal([link.obstacle for link in s.links], tel["obstacle"])
+        assert s.h_min == tel["h_min"] and s.tank == tel["tank"]
+        assert (s.qp_active, s.infeasible) == (tel["qp_active"], tel["infeasible"])
+        (o,) = s.obstacles
+        assert o.name == "obstacle_0" and o.radius == f32(HEAD_RADIUS)
+        assert [o.position.x, o.position.y, o.position.z] == [f32(v) for v in fed["head"][k]]
+        tr, want = topics["/truth"][k][3], fed["truth"][k]
+        assert [link.name for link in tr.links] == links
+        for key in ("surface", "centre", "closing"):
+            assert [getattr(link, key) for link in tr.links] == want[key].tolist(), key
+        np.testing.assert_array_equal([link.h for link in tr.links], np.float32(want["h"]))  # NaN kept
+        assert tr.contacts == k % 3 and list(tr.tip_position) == (fed["q"][k][:3] + 1).tolist()
 
 
 def test_tf_frames_are_the_urdf_links_and_compose_to_the_model_poses(episode, model):
@@ -295,7 +293,7 @@ def test_tf_frames_are_the_urdf_links_and_compose_to_the_model_poses(episode, mo
 def test_scene_draws_capsules_head_reference_and_coloured_clearance_lines(episode, model):
     path, fed, ref_pos, ref_quat = episode
     topics = read_all(path)
-    safety = {m[2].log_time: json.loads(m[2].data) for m in topics["/safety"]}
+    safety = {ns(k * DT): fed["telemetry"][k] for k in range(TICKS)}
     capsules = model.capsules()
     ids = [f"capsule/{c['name']}" for c in capsules] + ["obstacles", "reference", "clearances"]
     ref_rot = quat_matrix(*ref_quat)
@@ -402,11 +400,12 @@ KILLED = textwrap.dedent("""
     import os, signal, sys
     import nscbf
     model = nscbf.RobotModel.from_urdf(sys.argv[1])
-    rec = nscbf.Recorder(sys.argv[2], model, {"scenario": {"name": "killed"}})
-    rec.register_json_channel("/truth", "nscbf.Truth", '{"type": "object"}')
+    # no timed flush: only the chunk size and the explicit flush put messages in the file
+    rec = nscbf.Recorder(sys.argv[2], model, {"scenario": {"name": "killed"}}, flush_period_s=1e6)
+    rec.register_json_channel("/pad", "Pad", '{"type": "object", "properties": {}}')
     flushed, total = int(sys.argv[3]), int(sys.argv[4])
     for i in range(total):
-        rec.log_json("/truth", i * 1e-3, '{"i": %d, "pad": "%s"}' % (i, "x" * 200))
+        rec.log_json("/pad", i * 1e-3, '{"i": %d, "pad": "%s"}' % (i, "x" * 200))
         if i + 1 == flushed:
             rec.flush()
     os.kill(os.getpid(), signal.SIGKILL)  # no close, no destructors, no atexit
@@ -435,7 +434,7 @@ def test_a_killed_run_leaves_its_earlier_messages_readable(urdf_path, tmp_path):
     assert not data.endswith(b"\x89MCAP0\r\n"), "a killed run has no footer"
     messages, clean = linear_scan(path)
     assert not clean
-    truth = [m for topic, m in messages if topic == "/truth"]
+    truth = [m for topic, m in messages if topic == "/pad"]
     # Everything before the flush, plus every chunk completed after it, but not the open last chunk.
     assert flushed < len(truth) < total, len(truth)
     assert total - len(truth) <= 128 * 1024 // 240 + 1

@@ -11,6 +11,7 @@ import matplotlib.image
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 from test_readback import short_scenario
 
 import nscbf
@@ -30,10 +31,17 @@ def recordings(tmp_path_factory) -> dict[str, runner.EpisodeResult]:
 
 
 def raw(path: Path, topic: str, key: str) -> np.ndarray:
-    """One field of a JSON channel, straight from the file (an oracle independent of nscbf.recording)."""
+    """One field of a protobuf channel, straight from the file with mcap_protobuf (an oracle independent of
+    nscbf.recording); "links.centre" is the field of each entry of a repeated field; "t" the tick time
+    k * dt (the runner's time grid, dt = 1 ms here) from the log time."""
     with open(path, "rb") as f:
-        docs = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages(topics=[topic])]
-    return np.array([d[key] for d in docs], dtype=float)
+        items = list(make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(topics=[topic]))
+    if key == "t":
+        return np.rint(np.array([m.log_time for _, _, m, _ in items]) / 1e6) * 1e-3
+    outer, _, inner = key.partition(".")
+    if inner:
+        return np.array([[getattr(e, inner) for e in getattr(d, outer)] for *_, d in items], dtype=float)
+    return np.array([getattr(d, key) for *_, d in items], dtype=float)
 
 
 def lines(fig) -> dict[str, object]:
@@ -115,14 +123,15 @@ def test_fig4_plots_q_minus_q_mid_of_each_variant(recordings) -> None:
     assert set(got) == {f"q_mid_dist:join_boxes-{v}" for v in recordings}
     for v, res in recordings.items():
         with open(res.mcap_path, "rb") as f:
-            q = np.array([json.loads(m.data)["position"]
-                          for _, _, m in make_reader(f).iter_messages(topics=["/joint_states"])])
+            q = np.array([[j.position for j in d.joints] for *_, d in
+                          make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+                              topics=["/joint_states"])])
         line = got[f"q_mid_dist:join_boxes-{v}"]
         y = np.linalg.norm(q - np.asarray(model.q_mid), axis=1)
         assert np.array_equal(line.get_xdata(), raw(res.mcap_path, "/truth", "t"))
         assert np.allclose(line.get_ydata(), y, rtol=0, atol=1e-12)
-        # the controller's own |q - q_mid| agrees (the sensor is exact)
-        assert np.allclose(line.get_ydata(), raw(res.mcap_path, "/controller", "q_mid_dist"), rtol=0, atol=1e-12)
+        # the controller's own |q - q_mid| agrees (the sensor is exact; it is recorded in single precision)
+        assert np.allclose(line.get_ydata(), raw(res.mcap_path, "/controller", "q_mid_dist"), rtol=1e-6, atol=1e-9)
         assert line.get_label().endswith(f"({v})")
 
 
@@ -131,8 +140,7 @@ def test_distances_figure_plots_truth_per_link_and_the_safety_distance(recording
     model = nscbf.RobotModel.from_urdf(str(REPO / "models" / "panda.urdf"), tip="panda_hand_tcp")
     radii = np.array([c["radius"] for c in model.capsules()])
     head_radius = tomllib.loads(Path(recordings["no_qp"].metrics["scenario_file"]).read_text())["head"]["radius"]
-    with open(path, "rb") as f:
-        centre = np.array([json.loads(m.data)["centre"] for _, _, m in make_reader(f).iter_messages(topics=["/truth"])])
+    centre = raw(path, "/truth", "links.centre")
     fig = distances_figure(load_episode(path))
     got = lines(fig)
     t = raw(path, "/truth", "t")

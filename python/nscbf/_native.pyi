@@ -116,11 +116,17 @@ class Controller:
 
 class Recorder:
     """An MCAP recording of one episode. OSError when the file cannot be created or written; ValueError for
-    bad arguments and for use after close(). Usable as a context manager (closes on exit)."""
+    bad arguments and for use after close(). Usable as a context manager (closes on exit). The open chunk
+    is written out whenever it spans flush_period_s of simulated time: a killed run loses at most that."""
 
-    def __init__(self, path: str, model: RobotModel, metadata: dict[str, dict[str, str]]) -> None: ...
+    def __init__(
+        self, path: str, model: RobotModel, metadata: dict[str, dict[str, str]], flush_period_s: float = 0.1
+    ) -> None: ...
     @property
     def path(self) -> str: ...
+    @property
+    def links(self) -> list[str]:
+        """Link names of the per-link entries of /safety and /truth (the model's capsule order)."""
     def __enter__(self) -> Recorder: ...
     def __exit__(self, *exc: object) -> bool: ...
     def record_tick(
@@ -136,11 +142,27 @@ class Recorder:
     ) -> None:
         """Writes /joint_states, /controller, /safety from the controller's last tick; with visuals also /tf and
         /scene (link capsules, head spheres, end-effector reference, head-to-closest-point lines)."""
+    def record_truth(
+        self,
+        t: float,
+        surface: F64,
+        centre: F64,
+        closing: F64,
+        h: F64,
+        contacts: int,
+        tip_position: F64,
+        tip_quat: F64,
+        ref_position: F64,
+        ref_quat: F64,
+    ) -> None:
+        """Writes /truth: per-link arrays (links order; NaN allowed), tip and reference poses ([w, x, y, z])."""
     def register_json_channel(self, topic: str, schema_name: str, json_schema: str) -> None:
-        """Declares an extra JSON channel (e.g. /truth) with its JSON schema; once per topic."""
+        """Declares an extra JSON channel (e.g. /metrics) with its JSON schema; once per topic."""
     def log_json(self, topic: str, t: float, json: str) -> None:
         """A message on a JSON channel declared with register_json_channel."""
     def log(self, t: float, level: str, message: str) -> None:
         """/log entry; level in {debug, info, warning, error, fatal}."""
+    def attach(self, name: str, media_type: str, t: float, data: bytes) -> None:
+        """Stores a file in the recording as an MCAP attachment (e.g. the URDF, the scenario)."""
     def flush(self) -> None: ...
     def close(self) -> None: ...

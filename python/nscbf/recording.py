@@ -12,8 +12,10 @@ One linear pass over the file's records (`mcap.stream_reader.StreamReader`, the 
 the same for a finished file and for one whose writer was killed (no summary, no footer, last chunk cut):
 the scan stops at the first record it cannot read and keeps everything before it (`Recording.complete`
 tells which case it was, `Recording.problem` why the scan stopped). A file that is not MCAP at all is a
-RecordingError. JSON channels are decoded with `json`; `/log` (protobuf, foxglove.Log) with
-`mcap_protobuf`; the other protobuf channels (/tf, /scene) are kept as times only.
+RecordingError. Protobuf channels are decoded with `mcap_protobuf` from the descriptors stored in the
+file and flattened into columns (a repeated message field such as /safety's `links` gives one column
+per subfield, "links.h", of shape (N, n_links)); JSON channels are decoded with `json`; `/log` becomes
+LogEntry objects; /tf and /scene are kept as times only.
 
 Field names of the channels live in one table, SERIES, below.
 """
@@ -34,21 +36,25 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from nscbf.errors import NscbfError
 
+#: Column of every decoded topic: the tick's simulation time k * dt (s), k from the log time and dt from
+#: the metadata record "metrics" (the runner's own time grid, bit for bit); log time / 1e9 without it.
+TICK_TIME = "t"
+
 #: Per-tick series name -> (topic, JSON path in the message; "a.b" for nested objects). The one place
 #: that knows the channels' field names (docs/recording.md lists them).
 SERIES: dict[str, tuple[str, str]] = {
-    "t": ("/truth", "t"),
-    "q": ("/joint_states", "position"),
-    "qd": ("/joint_states", "velocity"),
-    "tau": ("/controller", "tau"),
+    "t": ("/truth", TICK_TIME),
+    "q": ("/joint_states", "joints.position"),
+    "qd": ("/joint_states", "joints.velocity"),
+    "tau": ("/joint_states", "joints.effort"),
     "tip_position": ("/truth", "tip_position"),
     "tip_quat": ("/truth", "tip_quat"),
     "ref_position": ("/truth", "ref_position"),
     "ref_quat": ("/truth", "ref_quat"),
-    "surface": ("/truth", "surface"),
-    "centre": ("/truth", "centre"),
-    "closing": ("/truth", "closing"),
-    "h": ("/truth", "h"),
+    "surface": ("/truth", "links.surface"),
+    "centre": ("/truth", "links.centre"),
+    "closing": ("/truth", "links.closing"),
+    "h": ("/truth", "links.h"),
     "truth_h_min": ("/truth", "h_min"),
     "contacts": ("/truth", "contacts"),
     "ctrl_h_min": ("/safety", "h_min"),
@@ -77,8 +83,8 @@ METRICS_SERIES = ("t", "q", "qd", "tip_position", "tip_quat", "ref_position", "r
 #: Metadata record with compute_metrics' parameters: a_br, safety_distance (JSON list), q_mid (JSON list).
 METRICS_RECORD = "metrics"
 
-#: Protobuf topics decoded into Python objects (the others keep their times only).
-DECODED_PROTOBUF = ("/log",)
+#: Protobuf topics kept as times only (geometry for the 3D view, costly to flatten, used by no series).
+UNDECODED_PROTOBUF = ("/tf", "/scene")
 
 
 class RecordingError(NscbfError, ValueError):
@@ -210,6 +216,7 @@ def read_recording(path: str | Path) -> Recording:
     topics: dict[str, Topic] = {}
     log: list[LogEntry] = []
     factory = DecoderFactory()
+    dt = _metadata_dt(metadata)
     for cid, msgs in messages.items():
         ch = channels.get(cid)
         if ch is None:  # its channel record was in the lost tail: cannot happen for a message before it
@@ -220,15 +227,70 @@ def read_recording(path: str | Path) -> Recording:
                       np.array([m.log_time for m in msgs], dtype=np.int64))
         if ch.message_encoding == "json":
             topic.fields = _columns(_decode_json(path, ch.topic, msgs))
-        elif ch.topic in DECODED_PROTOBUF and ch.message_encoding == "protobuf":
+        elif ch.message_encoding == "protobuf" and ch.topic not in UNDECODED_PROTOBUF:
             decode = factory.decoder_for(ch.message_encoding, schema)
-            if decode is not None:
-                for m in msgs:
-                    d = decode(m.data)
-                    log.append(LogEntry(m.log_time / 1e9, _enum_name(d, "level"), d.message, d.name))
+            if decode is None:
+                raise RecordingError(f"{path}: {ch.topic}: no protobuf schema to decode it with")
+            try:
+                decoded = [decode(m.data) for m in msgs]
+            except Exception as e:  # the protobuf runtime's DecodeError and friends
+                raise RecordingError(f"{path}: {ch.topic}: undecodable message ({type(e).__name__}: {e})") from None
+            if ch.topic == "/log":
+                log.extend(LogEntry(m.log_time / 1e9, _enum_name(d, "level"), d.message, d.name)
+                           for m, d in zip(msgs, decoded))
+            else:
+                topic.fields = _columns([_proto_dict(d) for d in decoded])
+        topic.fields[TICK_TIME] = (np.rint(topic.log_time_ns / (dt * 1e9)) * dt if dt
+                                   else topic.log_time_ns / 1e9)
         topics[ch.topic] = topic
     log.sort(key=lambda e: e.t)
     return Recording(path, metadata, topics, log, complete, problem)
+
+
+def _metadata_dt(metadata: dict[str, dict[str, str]]) -> float | None:
+    try:
+        dt = float(metadata.get(METRICS_RECORD, {})["dt"])
+    except (KeyError, ValueError):
+        return None
+    return dt if dt > 0 and np.isfinite(dt) else None
+
+
+def _proto_dict(msg: Any) -> dict[str, Any]:
+    """A protobuf message as a flat dict: every field, set or not (proto3 omits zeros on the wire); a
+    singular message field's subfields as "a.b"; a repeated message field as one list per subfield
+    ("links.h" -> [h of each link]); repeated scalars as lists; google.protobuf.Timestamp as integer ns."""
+    out: dict[str, Any] = {}
+    for f in msg.DESCRIPTOR.fields:
+        value = getattr(msg, f.name)
+        if f.message_type is None:
+            out[f.name] = list(value) if _is_repeated(f) else value
+        elif f.message_type.full_name == "google.protobuf.Timestamp":
+            if not _is_repeated(f):
+                out[f.name] = value.seconds * 1_000_000_000 + value.nanos
+        elif _is_repeated(f):
+            rows = [_proto_dict(v) for v in value]
+            for sub in rows[0] if rows else _flat_keys(f.message_type):
+                out[f"{f.name}.{sub}"] = [r[sub] for r in rows]
+        else:
+            for sub, v in _proto_dict(value).items():
+                out[f"{f.name}.{sub}"] = v
+    return out
+
+
+def _flat_keys(desc: Any) -> list[str]:
+    """The keys _proto_dict gives a message of this descriptor."""
+    keys: list[str] = []
+    for f in desc.fields:
+        if f.message_type is None or f.message_type.full_name == "google.protobuf.Timestamp":
+            keys.append(f.name)
+        else:
+            keys.extend(f"{f.name}.{sub}" for sub in _flat_keys(f.message_type))
+    return keys
+
+
+def _is_repeated(f: Any) -> bool:
+    # protobuf >= 5 has is_repeated; label is the older spelling
+    return bool(f.is_repeated) if hasattr(f, "is_repeated") else f.label == f.LABEL_REPEATED
 
 
 def _enum_name(msg: Any, field_name: str) -> str:

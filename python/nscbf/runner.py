@@ -39,32 +39,6 @@ from nscbf.trajectory import Trajectory, quat_from_matrix, quat_from_rpy
 ALL_ORDER = ("no_qp", "ns_qp", "no_ns")
 VISUAL_RATE_HZ = 100
 
-TRUTH_SCHEMA = {
-    "title": "nscbf truth",
-    "description": "Ground truth from MuJoCo's state at the tick the controller saw; arrays are per link "
-    "capsule in the model's capsule order (names in the recording metadata 'truth.links').",
-    "type": "object",
-    "properties": {
-        "t": {"type": "number", "description": "simulation time (s)"},
-        "surface": {"type": "array", "items": {"type": "number"},
-                    "description": "signed head-to-capsule surface distance, mj_geomDistance (m)"},
-        "centre": {"type": "array", "items": {"type": "number"},
-                   "description": "head centre to the closest point of the link segment, D_i (m)"},
-        "closing": {"type": "array", "items": {"type": "number"},
-                    "description": "dD_i/dt from the relative velocity (m/s), negative when closing"},
-        "h": {"type": "array", "items": {"type": "number"}, "description": "barrier (31) on the true state"},
-        "h_min": {"type": "number"},
-        "contacts": {"type": "integer", "description": "head-robot contacts in MuJoCo"},
-        "tip_position": {"type": "array", "items": {"type": "number"}},
-        "tip_quat": {"type": "array", "items": {"type": "number"}, "description": "[w, x, y, z]"},
-        "ref_position": {"type": "array", "items": {"type": "number"}, "description": "task reference (m)"},
-        "ref_quat": {"type": "array", "items": {"type": "number"}, "description": "task reference [w, x, y, z]"},
-    },
-    "required": ["t", "surface", "centre", "closing", "h", "h_min", "contacts", "tip_position", "tip_quat",
-                 "ref_position", "ref_quat"],
-}
-
-
 class Sensor:
     """What the controller sees of the joint state. Exact for now; the seam for noise and latency."""
 
@@ -258,7 +232,6 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
         mcap_path = out_dir / f"{stem}.mcap"
         metrics_path = out_dir / f"{stem}.metrics.json"
         recorder = nscbf.Recorder(str(mcap_path), model, metadata(sc, variant, links, controller, model, safety_distance))
-        recorder.register_json_channel("/truth", "nscbf.Truth", json.dumps(TRUTH_SCHEMA))
 
     q0 = np.asarray(sc.robot.q0, dtype=float)
     plant.reset(q0, head.position[0], head.linear_velocity[0])
@@ -297,12 +270,8 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
             if record:
                 recorder.record_tick(t, controller, q, qd, obstacles, ref.position[k], ref.quat[k],
                                      k % visual_every == 0)
-                recorder.log_json("/truth", t, json.dumps({
-                    "t": t, "surface": truth["surface"].tolist(), "centre": truth["centre"].tolist(),
-                    "closing": truth["closing"].tolist(), "h": h.tolist(), "h_min": float(h.min()),
-                    "contacts": int(truth["contacts"]), "tip_position": tip_p.tolist(), "tip_quat": tip_q.tolist(),
-                    "ref_position": ref.position[k].tolist(), "ref_quat": ref.quat[k].tolist(),
-                }))
+                recorder.record_truth(t, truth["surface"], truth["centre"], truth["closing"], h,
+                                      int(truth["contacts"]), tip_p, tip_q, ref.position[k], ref.quat[k])
             active, infeasible = bool(tel["qp_active"]), bool(tel["infeasible"])
             if active != prev_active:
                 recorder.log(t, "info", "QP constraint active" if active else "QP constraint inactive")

@@ -1,16 +1,16 @@
 //! `nscbf._native.Controller` over `nscbf_control::Controller`, plus the module functions `null_space` and
 //! `solve_q_desired` (standalone null space and q_D of (16) for a model).
 
-use nalgebra::{Isometry3, Matrix3, Quaternion, Rotation3, Translation3, UnitQuaternion};
+use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion};
 use numpy::PyArray1;
 use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use nscbf_control::{ControlError, ControlInput, Controller, ControllerSettings, Obstacle, SettingsError, TaskReference};
+use nscbf_control::{ControlInput, Controller, ControllerSettings, Obstacle, TaskReference};
 
-use crate::convert::{matrix, rows_into, to_py_vector, vector, vector3};
-use crate::error::{guard, value_error};
+use crate::convert::{matrix, obstacles_into, to_py_vector, unit_quaternion, vector, vector3};
+use crate::error::{control_error, guard, settings_error, value_error};
 use crate::model::PyRobotModel;
 
 /// A numpy float64 vector returned to Python.
@@ -87,18 +87,7 @@ impl PyController {
         };
         let q = vector::<7>("q", &q)?;
         let qd = vector::<7>("qd", &qd)?;
-        rows_into::<7>("obstacles", &obstacles, &mut self.rows)?;
-        self.obstacles.clear();
-        for (i, r) in self.rows.iter().enumerate() {
-            if r[6] < 0.0 {
-                return Err(value_error(format!("obstacles: row {i} has radius {} < 0", r[6])));
-            }
-            self.obstacles.push(Obstacle {
-                position: [r[0], r[1], r[2]].into(),
-                velocity: [r[3], r[4], r[5]].into(),
-                radius: r[6],
-            });
-        }
+        obstacles_into("obstacles", &obstacles, &mut self.rows, &mut self.obstacles)?;
         let Self { inner, obstacles, .. } = self;
         let tau = guard(|| {
             let input = ControlInput { t, q, qd, reference, obstacles };
@@ -184,35 +173,6 @@ pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(null_space, m)?)?;
     m.add_function(wrap_pyfunction!(solve_q_desired, m)?)?;
     Ok(())
-}
-
-/// "controller.<key>: <reason>" (the scenario's table is [controller]).
-fn settings_error(e: SettingsError) -> PyErr {
-    if e.key.is_empty() {
-        value_error(format!("controller: {}", e.reason))
-    } else {
-        value_error(format!("controller.{}: {}", e.key, e.reason))
-    }
-}
-
-/// Bad inputs are ValueErrors; a failure inside the controller is a RuntimeError.
-fn control_error(e: ControlError) -> PyErr {
-    match e {
-        ControlError::Settings(s) => settings_error(s),
-        ControlError::Input { what, reason } => value_error(format!("{what}: {reason}")),
-        e @ ControlError::TooManyObstacles { .. } => value_error(format!("obstacles: {e}")),
-        e => PyRuntimeError::new_err(e.to_string()),
-    }
-}
-
-/// A [w, x, y, z] quaternion argument, normalised; zero norm is an error.
-fn unit_quaternion(name: &str, a: &Bound<'_, PyAny>) -> PyResult<UnitQuaternion<f64>> {
-    let wxyz = vector::<4>(name, a)?;
-    let quat = Quaternion::new(wxyz[0], wxyz[1], wxyz[2], wxyz[3]);
-    if quat.norm() <= 1e-9 {
-        return Err(value_error(format!("{name}: must have a nonzero norm")));
-    }
-    Ok(UnitQuaternion::from_quaternion(quat))
 }
 
 /// A 4x4 homogeneous pose argument: a proper rotation (to 1e-6) and a last row [0, 0, 0, 1].

@@ -3,7 +3,8 @@
 //! (a list, another dtype), ValueError for a wrong shape or a non-finite element, e.g.
 //! `q: expected a float64 array of shape (7,), got a float32 array of shape (7,)`.
 
-use nalgebra::{Matrix4, SMatrix, SVector, Vector3};
+use nalgebra::{Matrix4, Quaternion, SMatrix, SVector, UnitQuaternion, Vector3};
+use nscbf_control::Obstacle;
 use numpy::ndarray::{Dimension, Ix1, Ix2};
 use numpy::{
     PyArray1, PyArray2, PyArrayDescrMethods, PyReadonlyArray, PyUntypedArray, PyUntypedArrayMethods,
@@ -150,4 +151,49 @@ pub(crate) fn to_py_matrix<'py, const R: usize, const C: usize>(
 /// 4x4 homogeneous matrix of an isometry, for numpy.
 pub(crate) fn isometry_to_matrix(iso: &nalgebra::Isometry3<f64>) -> Matrix4<f64> {
     iso.to_homogeneous()
+}
+
+/// A [w, x, y, z] quaternion argument, normalised; zero norm is an error.
+pub(crate) fn unit_quaternion(name: &str, a: &Bound<'_, PyAny>) -> PyResult<UnitQuaternion<f64>> {
+    let wxyz = vector::<4>(name, a)?;
+    let quat = Quaternion::new(wxyz[0], wxyz[1], wxyz[2], wxyz[3]);
+    if quat.norm() <= 1e-9 {
+        return Err(value_error(format!("{name}: must have a nonzero norm")));
+    }
+    Ok(UnitQuaternion::from_quaternion(quat))
+}
+
+/// Obstacle rows [x, y, z, vx, vy, vz, r] (k, 7) into `out`, through the reused `rows`; r >= 0.
+pub(crate) fn obstacles_into(
+    name: &str,
+    a: &Bound<'_, PyAny>,
+    rows: &mut Vec<[f64; 7]>,
+    out: &mut Vec<Obstacle>,
+) -> PyResult<()> {
+    rows_into::<7>(name, a, rows)?;
+    out.clear();
+    for (i, r) in rows.iter().enumerate() {
+        if r[6] < 0.0 {
+            return Err(value_error(format!("{name}: row {i} has radius {} < 0", r[6])));
+        }
+        out.push(Obstacle { position: [r[0], r[1], r[2]].into(), velocity: [r[3], r[4], r[5]].into(), radius: r[6] });
+    }
+    Ok(())
+}
+
+/// A (n,) float64 array argument whose elements may be NaN (values that do not exist this tick), as a
+/// Vec (reused through `out`); other non-finite values are errors.
+pub(crate) fn nan_vector_into(name: &str, obj: &Bound<'_, PyAny>, n: usize, out: &mut Vec<f64>) -> PyResult<()> {
+    let a = float_array::<Ix1>(name, &format!("({n},)"), obj)?;
+    if a.len() != n {
+        return Err(value_error(format!("{name}: expected a float64 array of shape ({n},), got {}", describe(obj))));
+    }
+    out.clear();
+    for (i, x) in a.as_array().iter().enumerate() {
+        if x.is_infinite() {
+            return Err(value_error(format!("{name}: element {i} is {x}, must be finite or NaN")));
+        }
+        out.push(*x);
+    }
+    Ok(())
 }

@@ -2,8 +2,10 @@
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
+use nscbf_control::{ControlError, SettingsError};
+use nscbf_record::RecordError;
 use pyo3::create_exception;
-use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::exceptions::{PyOSError, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 
 create_exception!(_native, ModelError, PyValueError, "A URDF that cannot be loaded or fails validation.");
@@ -46,5 +48,33 @@ pub(crate) struct ModelErrorWrap(pub nscbf_model::ModelError);
 impl From<nscbf_model::ModelError> for ModelErrorWrap {
     fn from(e: nscbf_model::ModelError) -> Self {
         Self(e)
+    }
+}
+
+/// "controller.<key>: <reason>" (the scenario's table is [controller]).
+pub(crate) fn settings_error(e: SettingsError) -> PyErr {
+    if e.key.is_empty() {
+        value_error(format!("controller: {}", e.reason))
+    } else {
+        value_error(format!("controller.{}: {}", e.key, e.reason))
+    }
+}
+
+/// Bad inputs are ValueErrors; a failure inside the controller is a RuntimeError.
+pub(crate) fn control_error(e: ControlError) -> PyErr {
+    match e {
+        ControlError::Settings(s) => settings_error(s),
+        ControlError::Input { what, reason } => value_error(format!("{what}: {reason}")),
+        e @ ControlError::TooManyObstacles { .. } => value_error(format!("obstacles: {e}")),
+        e => PyRuntimeError::new_err(e.to_string()),
+    }
+}
+
+/// Recorder I/O failures are OSError; everything else (bad time, unknown topic, bad JSON, closed)
+/// ValueError.
+pub(crate) fn record_error(e: RecordError) -> PyErr {
+    match e {
+        RecordError::Create { .. } | RecordError::Write { .. } => PyOSError::new_err(e.to_string()),
+        _ => value_error(e.to_string()),
     }
 }

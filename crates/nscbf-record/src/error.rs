@@ -80,6 +80,14 @@ pub enum RecordError {
         /// The name given.
         level: String,
     },
+    /// An argument that does not fit the recording (e.g. a controller of another robot model).
+    #[error("{path}: {message}")]
+    InvalidInput {
+        /// The recording's path.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
     /// A geometry value that is not finite (NaN or infinite) in a /tf or /scene message.
     #[error("{path}: {topic}: non-finite {what}")]
     NonFinite {

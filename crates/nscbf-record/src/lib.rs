@@ -1,15 +1,17 @@
 //! nscbf-record: one episode to one MCAP file, written through the Foxglove SDK.
 //!
-//! Channels: `/tf` (`foxglove.FrameTransforms`), `/scene` (`foxglove.SceneUpdate`), `/log`
-//! (`foxglove.Log`), all protobuf, plus JSON channels (message encoding `json`, schema encoding
-//! `jsonschema`) that the caller declares with [`Recorder::register_json`]. Every time is simulation time in
+//! [`Recorder`] is the file: `/tf` (`foxglove.FrameTransforms`), `/scene` (`foxglove.SceneUpdate`), `/log`
+//! (`foxglove.Log`), typed protobuf channels ([`Recorder::add_channel`]), JSON channels
+//! ([`Recorder::register_json`]), metadata and attachments. [`EpisodeRecorder`] adds the nscbf channels
+//! (`/joint_states`, `/controller`, `/safety`, `/truth`, messages generated from `proto/nscbf/*.proto`)
+//! and turns a [`nscbf_control::Controller`]'s tick into all of them. Every time is simulation time in
 //! seconds; it becomes both the MCAP log (and publish) time and the message's own timestamp, in
-//! nanoseconds. The crate knows nothing of the controller.
+//! nanoseconds.
 //!
 //! A killed process leaves a file without summary and footer. Chunks are small (128 KiB uncompressed by
-//! default), and each is written whole to the file as soon as it is complete (nothing is held in a
-//! buffer of the process), so a linear-scan reader recovers every message but those of the chunk being
-//! filled, and everything up to the last [`Recorder::flush`].
+//! default, and closed whenever they span [`RecordOptions::flush_period_s`] = 100 ms of simulated time),
+//! and each is written whole to the file as soon as it is complete (nothing is held in a buffer of the
+//! process), so a linear-scan reader recovers every message but those of the chunk being filled.
 //!
 //! ```no_run
 //! use nscbf_record::{LogLevel, Metadata, Recorder};
@@ -23,11 +25,15 @@
 //! # Ok::<(), nscbf_record::RecordError>(())
 //! ```
 
+mod episode;
 mod error;
+pub mod proto;
 mod scene;
 mod sink;
+mod telemetry;
 
-use std::collections::{BTreeMap, HashMap};
+use std::borrow::Cow;
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
@@ -37,12 +43,15 @@ use foxglove::messages::{
     FrameTransform, FrameTransforms, Log, SceneUpdate, Timestamp, Vector3 as FgVector3,
 };
 use foxglove::{
-    Channel, Context, McapCompression, McapWriteOptions, McapWriterHandle, RawChannel, Schema,
+    Channel, Context, Encode, McapAttachment, McapCompression, McapWriteOptions, McapWriterHandle,
+    RawChannel, Schema,
 };
 use nalgebra::Isometry3;
 use serde::Serialize;
 
+pub use episode::{EpisodeRecorder, CONTROLLER_TOPIC, JOINT_STATES_TOPIC, SAFETY_TOPIC, TRUTH_TOPIC};
 pub use error::RecordError;
+pub use telemetry::TruthSample;
 pub use scene::{barrier_color, CapsuleVisual, Clearance, SceneState, Sphere, WORLD_FRAME};
 use scene::{first_non_finite, quaternion, SceneMessage};
 use sink::SharedFile;
@@ -77,6 +86,9 @@ pub struct RecordOptions {
     pub compression: Compression,
     /// Barrier value at and above which a clearance line is fully green (> 0; m/s for the paper's h).
     pub h_green: f64,
+    /// Simulated time (s, > 0) after which the open chunk is closed and written out before the next
+    /// message: a killed run loses at most this much simulated time.
+    pub flush_period_s: f64,
 }
 
 impl Default for RecordOptions {
@@ -85,6 +97,7 @@ impl Default for RecordOptions {
             chunk_size: 128 * 1024,
             compression: Compression::Zstd,
             h_green: 0.5,
+            flush_period_s: 0.1,
         }
     }
 }
@@ -146,34 +159,6 @@ pub struct FramePose<'a> {
     pub pose: Isometry3<f64>,
 }
 
-/// JSON schema of [`JointStates`] (for a channel registered with [`Recorder::register_json`]).
-pub const JOINT_STATES_SCHEMA: &str = r#"{
-  "title": "nscbf.JointStates",
-  "description": "Joint positions, velocities and commanded torques, one entry per joint in name order.",
-  "type": "object",
-  "properties": {
-    "name": {"type": "array", "items": {"type": "string"}, "description": "joint names"},
-    "position": {"type": "array", "items": {"type": "number"}, "description": "rad"},
-    "velocity": {"type": "array", "items": {"type": "number"}, "description": "rad/s"},
-    "effort": {"type": "array", "items": {"type": "number"}, "description": "commanded torque, Nm"}
-  },
-  "required": ["name", "position", "velocity", "effort"],
-  "additionalProperties": false
-}"#;
-
-/// A `/joint_states` message (JSON), schema [`JOINT_STATES_SCHEMA`].
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct JointStates<'a> {
-    /// Joint names.
-    pub name: &'a [String],
-    /// Positions (rad).
-    pub position: &'a [f64],
-    /// Velocities (rad/s).
-    pub velocity: &'a [f64],
-    /// Efforts: the commanded torques (Nm).
-    pub effort: &'a [f64],
-}
-
 type Writer = McapWriterHandle<SharedFile>;
 
 /// An open recording. Finish it with [`Recorder::finish`] to see any error; dropping it finishes too.
@@ -187,6 +172,10 @@ pub struct Recorder {
     scene: Channel<SceneUpdate>,
     log: Channel<Log>,
     json: HashMap<String, Arc<RawChannel>>,
+    /// Every topic declared so far (built-in, typed and JSON).
+    topics: HashSet<String>,
+    flush_period_ns: u64,
+    next_flush_ns: u64,
     // Messages reused from call to call so that a steady-state tick allocates (almost) nothing.
     tf_msg: FrameTransforms,
     scene_msg: SceneMessage,
@@ -222,6 +211,13 @@ impl Recorder {
                 path,
                 message: "chunk_size must be > 0".into(),
             });
+        }
+        if !(options.flush_period_s.is_finite() && options.flush_period_s > 0.0) {
+            let message = format!(
+                "flush_period_s must be finite and > 0, got {}",
+                options.flush_period_s
+            );
+            return Err(RecordError::InvalidOptions { path, message });
         }
         if !(options.h_green.is_finite() && options.h_green > 0.0) {
             let message = format!("h_green must be finite and > 0, got {}", options.h_green);
@@ -266,6 +262,9 @@ impl Recorder {
             scene,
             log,
             json: HashMap::new(),
+            topics: [TF_TOPIC, SCENE_TOPIC, LOG_TOPIC].map(String::from).into(),
+            flush_period_ns: seconds_to_nanos(options.flush_period_s).unwrap_or(u64::MAX).max(1),
+            next_flush_ns: 0,
             tf_msg: FrameTransforms::default(),
             scene_msg: SceneMessage::new(options.h_green),
             log_msg: Log::default(),
@@ -344,7 +343,7 @@ impl Recorder {
             n += 1;
         }
         self.tf_msg.transforms.truncate(n);
-        self.writer()?;
+        self.before_write(ns)?;
         self.tf.log_with_time(&self.tf_msg, ns);
         self.check()
     }
@@ -356,7 +355,7 @@ impl Recorder {
             return Err(self.non_finite(SCENE_TOPIC, what));
         }
         self.scene_msg.update(timestamp(ns), state);
-        self.writer()?;
+        self.before_write(ns)?;
         self.scene.log_with_time(&self.scene_msg.update, ns);
         self.check()
     }
@@ -377,7 +376,7 @@ impl Recorder {
         m.name.push_str(name);
         m.message.clear();
         m.message.push_str(message);
-        self.writer()?;
+        self.before_write(ns)?;
         self.log.log_with_time(&self.log_msg, ns);
         self.check()
     }
@@ -391,12 +390,7 @@ impl Recorder {
         json_schema: &str,
     ) -> Result<(), RecordError> {
         self.writer()?;
-        if self.json.contains_key(topic) || [TF_TOPIC, SCENE_TOPIC, LOG_TOPIC].contains(&topic) {
-            return Err(RecordError::DuplicateTopic {
-                path: self.path.clone(),
-                topic: topic.to_string(),
-            });
-        }
+        self.claim_topic(topic)?;
         serde_json::from_str::<serde::de::IgnoredAny>(json_schema)
             .map_err(|source| self.json_error(topic, "schema", source))?;
         let channel = self
@@ -440,7 +434,7 @@ impl Recorder {
 
     fn log_json_bytes(&mut self, topic: &str, t: f64, bytes: &[u8]) -> Result<(), RecordError> {
         let ns = self.nanos(topic, t)?;
-        self.writer()?;
+        self.before_write(ns)?;
         let Some(channel) = self.json.get(topic) else {
             return Err(RecordError::UnknownTopic {
                 path: self.path.clone(),
@@ -449,6 +443,71 @@ impl Recorder {
         };
         channel.log_with_meta(bytes, foxglove::PartialMetadata::with_log_time(ns));
         self.check()
+    }
+
+    /// Declares a channel of messages of type `T` (protobuf with its schema, e.g. a [`proto`] message or
+    /// a `foxglove::messages` one) on `topic`; once per topic.
+    pub fn add_channel<T: Encode>(&mut self, topic: &str) -> Result<Channel<T>, RecordError> {
+        self.writer()?;
+        self.claim_topic(topic)?;
+        Ok(self.context.channel_builder(topic).build::<T>())
+    }
+
+    /// Writes `msg` on a channel from [`Recorder::add_channel`] at `t` (s), the log and publish time.
+    pub fn log_message<T: Encode>(
+        &mut self,
+        channel: &Channel<T>,
+        t: f64,
+        msg: &T,
+    ) -> Result<(), RecordError> {
+        let ns = self.nanos(channel.topic(), t)?;
+        self.before_write(ns)?;
+        channel.log_with_time(msg, ns);
+        self.check()
+    }
+
+    /// Stores a file in the recording (an MCAP attachment, e.g. the URDF or the scenario), stamped `t`.
+    pub fn attach(
+        &mut self,
+        name: &str,
+        media_type: &str,
+        t: f64,
+        data: &[u8],
+    ) -> Result<(), RecordError> {
+        let ns = self.nanos("attachment", t)?;
+        let writer = self.writer()?;
+        let r = writer.attach(&McapAttachment {
+            log_time: ns,
+            create_time: ns,
+            name: name.to_string(),
+            media_type: media_type.to_string(),
+            data: Cow::Borrowed(data),
+        });
+        r.map_err(|e| self.write_error(format!("attachment {name}: {e}")))?;
+        self.check()
+    }
+
+    fn claim_topic(&mut self, topic: &str) -> Result<(), RecordError> {
+        if !self.topics.insert(topic.to_string()) {
+            return Err(RecordError::DuplicateTopic {
+                path: self.path.clone(),
+                topic: topic.to_string(),
+            });
+        }
+        Ok(())
+    }
+
+    /// Before a message at `ns`: once the open chunk spans the flush period of simulated time, close it
+    /// and write it out, so that a kill loses at most that much.
+    fn before_write(&mut self, ns: u64) -> Result<(), RecordError> {
+        self.writer()?;
+        if ns >= self.next_flush_ns {
+            if self.next_flush_ns > 0 {
+                self.flush()?;
+            }
+            self.next_flush_ns = ns.saturating_add(self.flush_period_ns);
+        }
+        Ok(())
     }
 
     /// Closes the current chunk and flushes it to the file: everything written so far survives a kill.
@@ -521,7 +580,7 @@ impl Recorder {
         }
     }
 
-    fn nanos(&self, topic: &str, t: f64) -> Result<u64, RecordError> {
+    pub(crate) fn nanos(&self, topic: &str, t: f64) -> Result<u64, RecordError> {
         seconds_to_nanos(t).ok_or_else(|| RecordError::InvalidTime {
             path: self.path.clone(),
             topic: topic.to_string(),

@@ -4,12 +4,13 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
+use foxglove::messages::{JointState, JointStates};
 use foxglove::messages::{FrameTransforms, Log, SceneUpdate};
 use foxglove::Decode;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use nscbf_record::{
-    barrier_color, seconds_to_nanos, CapsuleVisual, Clearance, FramePose, JointStates, LogLevel,
-    Metadata, RecordError, RecordOptions, Recorder, SceneState, Sphere, JOINT_STATES_SCHEMA,
+    barrier_color, seconds_to_nanos, CapsuleVisual, Clearance, FramePose, LogLevel,
+    Metadata, RecordError, RecordOptions, Recorder, SceneState, Sphere,
 };
 
 fn temp_path(tag: &str) -> PathBuf {
@@ -58,7 +59,7 @@ fn write_episode(ticks: usize) -> Result<Written, RecordError> {
         b: Vector3::new(0.0, 0.0, 0.1),
         radius: 0.07,
     }])?;
-    rec.register_json("/joint_states", "nscbf.JointStates", JOINT_STATES_SCHEMA)?;
+    let joint_states = rec.add_channel::<JointStates>("/joint_states")?;
     rec.register_json(
         "/truth",
         "nscbf.Truth",
@@ -67,14 +68,23 @@ fn write_episode(ticks: usize) -> Result<Written, RecordError> {
     let names: Vec<String> = (1..=2).map(|i| format!("panda_joint{i}")).collect();
     for i in 0..ticks {
         let t = i as f64 * 1e-3;
-        rec.log_json_value(
-            "/joint_states",
+        let joints = names
+            .iter()
+            .zip([t, -t])
+            .map(|(name, q)| JointState {
+                name: name.clone(),
+                position: Some(q),
+                velocity: Some(1.0),
+                acceleration: None,
+                effort: Some(0.25),
+            })
+            .collect();
+        rec.log_message(
+            &joint_states,
             t,
             &JointStates {
-                name: &names,
-                position: &[t, -t],
-                velocity: &[1.0, -1.0],
-                effort: &[0.5, 0.25],
+                timestamp: None,
+                joints,
             },
         )?;
         rec.log_json("/truth", t, &format!(r#"{{"h": {}}}"#, 0.5 - t))?;
@@ -154,7 +164,7 @@ fn channels_schemas_counts_times_and_metadata_round_trip() -> Result<(), Box<dyn
         ("/tf", "protobuf", "foxglove.FrameTransforms", "protobuf"),
         ("/scene", "protobuf", "foxglove.SceneUpdate", "protobuf"),
         ("/log", "protobuf", "foxglove.Log", "protobuf"),
-        ("/joint_states", "json", "nscbf.JointStates", "jsonschema"),
+        ("/joint_states", "protobuf", "foxglove.JointStates", "protobuf"),
         ("/truth", "json", "nscbf.Truth", "jsonschema"),
     ];
     for (topic, encoding, schema_name, schema_encoding) in expect {
@@ -167,28 +177,16 @@ fn channels_schemas_counts_times_and_metadata_round_trip() -> Result<(), Box<dyn
             "{topic}"
         );
     }
-    let js_schema = &by_topic["/joint_states"][0]
-        .channel
-        .schema
-        .as_ref()
-        .ok_or("no schema")?
-        .data;
-    assert_eq!(&js_schema[..], JOINT_STATES_SCHEMA.as_bytes());
-
     // Times: log time = publish time = the simulation time given, per message, in order.
     for (i, m) in by_topic["/joint_states"].iter().enumerate() {
         let ns = seconds_to_nanos(i as f64 * 1e-3).ok_or("time")?;
         assert_eq!((m.log_time, m.publish_time), (ns, ns));
         assert_eq!(ns, i as u64 * 1_000_000);
-        let v: serde_json::Value = serde_json::from_slice(&m.data)?;
-        assert_eq!(
-            v["name"],
-            serde_json::json!(["panda_joint1", "panda_joint2"])
-        );
-        // serde_json's reader (without float_roundtrip) may be 1 ulp off; the writer is exact.
-        let p0 = v["position"][0].as_f64().ok_or("position")?;
-        assert!((p0 - i as f64 * 1e-3).abs() <= 1e-15 * p0.abs());
-        assert_eq!(v["effort"], serde_json::json!([0.5, 0.25]));
+        let js = JointStates::decode(&m.data[..])?;
+        let names: Vec<&str> = js.joints.iter().map(|j| j.name.as_str()).collect();
+        assert_eq!(names, ["panda_joint1", "panda_joint2"]);
+        assert_eq!(js.joints[0].position, Some(i as f64 * 1e-3), "doubles exact");
+        assert_eq!(js.joints[1].effort, Some(0.25));
     }
 
     // /tf: decoded frames, poses and message timestamps.
@@ -313,12 +311,14 @@ fn linear_scan(buf: &[u8]) -> (Vec<mcap::Message<'static>>, bool) {
 fn killed_run(
     tag: &str,
     chunk_size: u64,
+    flush_period_s: f64,
     flush_after: Option<usize>,
     total: usize,
 ) -> Result<Vec<u8>, Box<dyn std::error::Error>> {
     let path = temp_path(tag);
     let options = RecordOptions {
         chunk_size,
+        flush_period_s,
         ..RecordOptions::default()
     };
     let mut rec = Recorder::create_with_options(&path, &metadata(), options)?;
@@ -359,10 +359,23 @@ fn recovered(buf: &[u8]) -> Result<usize, Box<dyn std::error::Error>> {
 fn a_killed_recorder_leaves_exactly_the_flushed_messages_when_the_chunk_is_large(
 ) -> Result<(), Box<dyn std::error::Error>> {
     // 1 MiB chunks never fill here: only the flush puts messages in the file.
-    let buf = killed_run("killed-flush", 1 << 20, Some(500), 800)?;
+    let buf = killed_run("killed-flush", 1 << 20, NO_TIMED_FLUSH, Some(500), 800)?;
     assert_eq!(recovered(&buf)?, 500);
-    let buf = killed_run("killed-noflush", 1 << 20, None, 800)?;
+    let buf = killed_run("killed-noflush", 1 << 20, NO_TIMED_FLUSH, None, 800)?;
     assert_eq!(recovered(&buf)?, 0);
+    Ok(())
+}
+
+/// A flush period longer than any test episode: only chunk size and explicit flushes count.
+const NO_TIMED_FLUSH: f64 = 1e6;
+
+#[test]
+fn a_killed_recorder_loses_at_most_the_flush_period_of_simulated_time(
+) -> Result<(), Box<dyn std::error::Error>> {
+    // Messages 1 ms apart, 1 MiB chunks that never fill: only the 100 ms flush period writes them out.
+    // Dying after t = 0.799 s leaves every message before t = 0.7 s (flushed when the one at 0.7 came).
+    let buf = killed_run("killed-timed", 1 << 20, 0.1, None, 800)?;
+    assert_eq!(recovered(&buf)?, 700);
     Ok(())
 }
 
@@ -370,7 +383,7 @@ fn a_killed_recorder_leaves_exactly_the_flushed_messages_when_the_chunk_is_large
 fn a_killed_recorder_loses_at_most_the_open_chunk() -> Result<(), Box<dyn std::error::Error>> {
     // A message is ~80 bytes of record; a 4 KiB chunk closes after ~50 of them.
     let (chunk, total) = (4096, 800);
-    let buf = killed_run("killed-chunks", chunk, None, total)?;
+    let buf = killed_run("killed-chunks", chunk, NO_TIMED_FLUSH, None, total)?;
     let n = recovered(&buf)?;
     assert!(
         n < total && total - n <= chunk as usize / 60,
