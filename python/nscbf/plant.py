@@ -145,7 +145,10 @@ class Plant:
         ref.add_geom(name="ee_reference", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.01, 0, 0],
                      rgba=[0.1, 0.8, 0.1, 0.5], contype=0, conaffinity=0, density=0.0)
 
-        self.model = spec.compile()
+        try:
+            self.model = spec.compile()
+        except ValueError as e:  # MuJoCo's compiler refuses what the checks before it let through
+            raise PlantError(f"{urdf}: MuJoCo cannot compile the scene: {str(e).strip()}") from None
         self.data = mujoco.MjData(self.model)
         m = self.model
         self.head_radius = float(head_radius)

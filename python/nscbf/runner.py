@@ -73,14 +73,9 @@ def prepare(scenario_path: str | Path, variant: str, out_dir: str | Path) -> Pre
     if variant != "all" and variant not in scn.VARIANTS:
         raise ScenarioError(f"--variant: unknown variant {variant!r} (choose from {', '.join(scn.VARIANTS)}, all)")
     sc = scn.load(scenario_path)
-    model = scn.load_model(sc)
     variants = ALL_ORDER if variant == "all" else (variant,)
     for v in variants:
-        scn.make_controller(sc, model, v)  # the native side validates the [controller] table
-    try:
-        make_plant(sc, model)
-    except PlantError as e:
-        raise ScenarioError(f"{sc.path}: {e}") from None
+        episode_parts(sc, v)
     out = Path(out_dir)
     stems = [sc.name] if variant != "all" else [f"{sc.name}-{v}" for v in variants]
     check_output(out, stems)
@@ -170,11 +165,48 @@ def head_trajectory(sc: scn.Scenario) -> Trajectory:
 
 
 def make_plant(sc: scn.Scenario, model: Any) -> Plant:
-    """The MuJoCo plant of a scenario; truth is reported in the order of the model's capsules."""
+    """The MuJoCo plant of a scenario; truth is reported in the order of the model's capsules. What MuJoCo
+    refuses is a ScenarioError naming the scenario file and the URDF."""
     links = [c["link"] for c in model.capsules()]
     boxes = [BoxGeom(b.name, b.position, b.size, b.rgba, b.attach) for b in sc.boxes]
-    return Plant(sc.robot.urdf, sc.head.contact_radius, tip=sc.robot.tip, link_order=links, boxes=boxes,
-                 timestep=sc.dt)
+    try:
+        return Plant(sc.robot.urdf, sc.head.contact_radius, tip=sc.robot.tip, link_order=links, boxes=boxes,
+                     timestep=sc.dt)
+    except PlantError as e:
+        raise ScenarioError(f"{sc.path}: robot.urdf: {e}") from None
+
+
+#: Memory the per-tick series of one episode may take (they are kept whole for the metrics). Until the
+#: runner streams them, a longer episode is refused up front rather than dying of a MemoryError mid-run.
+SERIES_MEMORY_LIMIT_BYTES = 4 << 30
+
+
+def series_bytes_per_tick(links: int) -> int:
+    """What one tick costs in memory: the series (_allocate), the task's and the head's sampled references
+    (14 floats each: t, position, quaternion, linear and angular velocity) and the time grid."""
+    series = sum(a.nbytes for a in _allocate(1, links).values())
+    return series + 2 * 8 * 14 + 8
+
+
+def episode_parts(sc: scn.Scenario, variant: str) -> tuple[Any, Any, Plant]:
+    """The model, controller (reset at q0) and plant of one episode: the validation every episode passes,
+    through the CLI (`prepare`) and the API (`run_episode`) alike. ScenarioError naming the file and the
+    key on anything the scenario asks that cannot run; nothing is written."""
+    model = scn.load_model(sc)
+    controller = scn.make_controller(sc, model, variant)
+    try:
+        controller.reset(np.asarray(sc.robot.q0, dtype=float))
+    except ValueError as e:  # e.g. a q0 at which the tip Jacobian is singular
+        raise ScenarioError(f"{sc.path}: robot.q0: {e}") from None
+    per_tick = series_bytes_per_tick(len(model.capsules()))
+    if sc.steps * per_tick > SERIES_MEMORY_LIMIT_BYTES:
+        limit = SERIES_MEMORY_LIMIT_BYTES // per_tick
+        raise ScenarioError(
+            f"{sc.path}: scenario.duration: {sc.duration} s at scenario.control_rate_hz = {sc.control_rate_hz} is "
+            f"{sc.steps} ticks; an episode keeps {per_tick} bytes per tick in memory for its metrics, so at most "
+            f"{limit} ticks ({limit / sc.control_rate_hz:.0f} s at this rate) fit the "
+            f"{SERIES_MEMORY_LIMIT_BYTES >> 30} GiB an episode may use")
+    return model, controller, make_plant(sc, model)
 
 
 def metadata(sc: scn.Scenario, variant: str, links: list[str], controller: Any, model: Any,
@@ -204,9 +236,7 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
     (`error` key); it does not raise. With record=False it writes nothing (out_dir is unused) and only
     returns the metrics and series: campaigns run thousands of episodes this way."""
     stem = stem or sc.name
-    model = scn.load_model(sc)
-    controller = scn.make_controller(sc, model, variant)
-    plant = make_plant(sc, model)
+    model, controller, plant = episode_parts(sc, variant)
     sensor = sensor or Sensor()
     links = plant.link_names
     settings = controller_settings(controller)

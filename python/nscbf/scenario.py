@@ -21,6 +21,12 @@ from nscbf.errors import ScenarioError
 
 VARIANTS = ("ns_qp", "no_qp", "no_ns")
 RESERVED_GEOM_NAMES = ("table", "head", "ee_reference")  # geoms the plant adds itself
+#: Every position (waypoints, boxes) lies within this distance of the robot's base on each axis (m): the
+#: Panda reaches 0.86 m, and values beyond it are typos that would overflow the references (1e300 squared).
+WORKSPACE_BOUND_M = 10.0
+#: Box sizes (full extent, m): MuJoCo refuses sizes below its mjMINVAL (1e-15); a visual box smaller than
+#: a micrometre or larger than the workspace is a typo.
+BOX_SIZE_RANGE_M = (1e-6, 2 * WORKSPACE_BOUND_M)
 
 
 @dataclass(frozen=True)
@@ -164,7 +170,7 @@ class _Ctx:
             if not out and (t < t_min or (t == t_min and not t_min_inclusive)):
                 op = ">=" if t_min_inclusive else ">"
                 raise self.error(f"{wk}.t", f"must be {op} {t_min}, got {t}")
-            pos = self.vector(w["position"], f"{wk}.position", 3)
+            pos = self.vector(w["position"], f"{wk}.position", 3, ge=-WORKSPACE_BOUND_M, le=WORKSPACE_BOUND_M)
             rpy = self.vector(w["rpy"], f"{wk}.rpy", 3) if "rpy" in w else None
             out.append(Waypoint(t, pos, rpy))  # type: ignore[arg-type]
         return tuple(out)
@@ -238,8 +244,9 @@ def from_dict(doc: dict[str, Any], path: Path, text: str, key_prefix: str = "") 
             ctx.table(b, bk, {"name", "position", "size"}, {"rgba", "attach"})
             boxes.append(Box(
                 name=ctx.string(b["name"], f"{bk}.name"),
-                position=ctx.vector(b["position"], f"{bk}.position", 3),  # type: ignore[arg-type]
-                size=ctx.vector(b["size"], f"{bk}.size", 3, gt=0.0),  # type: ignore[arg-type]
+                position=ctx.vector(b["position"], f"{bk}.position", 3, ge=-WORKSPACE_BOUND_M,  # type: ignore[arg-type]
+                                    le=WORKSPACE_BOUND_M),
+                size=ctx.vector(b["size"], f"{bk}.size", 3, ge=BOX_SIZE_RANGE_M[0], le=BOX_SIZE_RANGE_M[1]),  # type: ignore[arg-type]
                 rgba=ctx.vector(b.get("rgba", [0.8, 0.2, 0.2, 1.0]), f"{bk}.rgba", 4, ge=0.0, le=1.0),  # type: ignore[arg-type]
                 attach=ctx.string(b.get("attach", "world"), f"{bk}.attach"),
             ))
@@ -275,12 +282,22 @@ def from_dict(doc: dict[str, Any], path: Path, text: str, key_prefix: str = "") 
 
 
 def check_against_model(scenario: Scenario, model: Any, joint_names: list[str] | None = None) -> None:
-    """q0 within the model's joint limits (the joint is named when not)."""
+    """What needs the robot model: q0 within the joint limits (the joint is named when not), every box
+    attached to a frame of the robot and named unlike the URDF's collision geoms (MuJoCo's geom names)."""
     names = joint_names if joint_names is not None else list(model.joint_names)
     ctx = _Ctx(scenario.path)
     for i, (q, lo, hi) in enumerate(zip(scenario.robot.q0, model.q_min, model.q_max)):
         if not lo <= q <= hi:
             raise ctx.error(f"robot.q0[{i}]", f"{q} is outside the limits of {names[i]} [{lo}, {hi}]")
+    frames = list(model.link_names)
+    geoms = {c["name"] for c in model.capsules()}
+    for i, box in enumerate(scenario.boxes):
+        if box.attach != "world" and box.attach not in frames:
+            raise ctx.error(f"scene.boxes[{i}].attach", f"unknown frame {box.attach!r} (world or one of "
+                            f"{', '.join(frames)})")
+        if box.name in geoms:
+            raise ctx.error(f"scene.boxes[{i}].name", f"{box.name!r} is the name of a collision geom of "
+                            f"{scenario.robot.urdf.name}; choose another")
 
 
 def load_model(scenario: Scenario) -> Any:
