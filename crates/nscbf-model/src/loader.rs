@@ -121,7 +121,7 @@ pub(crate) fn load(xml_text: &str, tip: &str) -> Result<RobotModel, ModelError> 
         if let (Some((b, iso)), true) = (in_body, has_inertial) {
             let part = mass_part(link, &iso)?;
             if is_revolute && part.mass < MIN_MOVING_MASS {
-                let reason = format!("mass {} must be >= {MIN_MOVING_MASS} kg", part.mass);
+                let reason = format!("mass {:?} must be >= {MIN_MOVING_MASS:e} kg", part.mass);
                 return Err(ModelError::MissingInertial {
                     link: link.name.clone(),
                     reason,
@@ -494,7 +494,7 @@ fn mass_part(
 /// triangle inequality (A + B >= C, as MuJoCo requires); a massless part has no inertia.
 fn check_inertia(mass: f64, inertia: &Matrix3<f64>) -> Result<(), String> {
     if !(mass.is_finite() && (0.0..=MAX_MASS).contains(&mass)) {
-        return Err(format!("mass {mass} must be in [0, {MAX_MASS}] kg"));
+        return Err(format!("mass {mass:?} must be in [0, {MAX_MASS}] kg"));
     }
     if inertia.iter().any(|x| !(x.is_finite() && x.abs() <= MAX_INERTIA)) {
         return Err(format!("inertia entries must be finite and within +-{MAX_INERTIA} kg m^2"));
