@@ -8,7 +8,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 OUT ?= recordings
 SCENARIO ?= scenarios/join_boxes.toml
 
-.PHONY: setup build run test test-rs test-py check bench clean
+.PHONY: setup build run test test-rs test-py check bench fuzz clean
 
 setup: build
 
@@ -39,6 +39,16 @@ check: setup
 bench: setup
 	cargo bench --workspace
 	$(PY) -m nscbf.bench
+
+# The long fuzz run (the short one is part of `make test`): proptest targets (URDF loading, the control
+# tick) with PROPTEST_CASES cases per property, then the hypothesis tests with the "fuzz" profile
+# (tests/conftest.py). Niced: it shares the machine. Findings are replayed from proptest-regressions/ and
+# .hypothesis/.
+PROPTEST_CASES ?= 100000
+fuzz: setup
+	PROPTEST_CASES=$(PROPTEST_CASES) nice cargo test --release --locked -p nscbf-model --test fuzz_urdf
+	PROPTEST_CASES=$(PROPTEST_CASES) nice cargo test --release --locked -p nscbf-control --test fuzz_tick
+	HYPOTHESIS_PROFILE=fuzz nice $(PY) -m pytest -q tests/test_fuzz_inputs.py
 
 clean:
 	rm -rf $(VENV) target recordings
