@@ -338,3 +338,14 @@ def test_recorder_that_cannot_create_its_file_names_it(tcp_model, tmp_path) -> N
 
     with pytest.raises(OSError, match="nowhere/x.mcap"):
         nscbf.Recorder(str(tmp_path / "nowhere" / "x.mcap"), tcp_model, {})
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e154, 1e300])
+def test_qp_row_of_any_scale_is_solved(scale) -> None:
+    """z0 + z1 >= 1 (as -z0 - z1 <= -1) scaled by 1e154 used to overflow the row normalisation and be
+    reported infeasible; the answer is the scale-free one, z = (0.5, 0.5)."""
+    from nscbf import _native
+
+    status, z = _native.solve_qp_instance(np.array([[-scale, -scale]]), np.array([-scale]))
+    assert status == "Solved"
+    assert z == pytest.approx((0.5, 0.5), abs=1e-7)
