@@ -268,11 +268,17 @@ fn load_err(xml: &str, tip: &str) -> String {
     }
 }
 
+/// The text of the `<tag name="name"..>` element, up to its closing tag.
+fn element_block(tag: &str, name: &str) -> &'static str {
+    let start = URDF.find(&format!("<{tag} name=\"{name}\"")).unwrap_or(0);
+    let close = format!("</{tag}>");
+    let len = URDF[start..].find(&close).unwrap_or(0) + close.len();
+    &URDF[start..start + len]
+}
+
 /// The `<joint name=..>` element text of `joint`.
 fn joint_block(joint: &str) -> &'static str {
-    let start = URDF.find(&format!("<joint name=\"{joint}\"")).unwrap_or(0);
-    let len = URDF[start..].find("</joint>").unwrap_or(0) + "</joint>".len();
-    &URDF[start..start + len]
+    element_block("joint", joint)
 }
 
 #[test]
@@ -474,9 +480,7 @@ fn error_inertia_not_positive_definite_or_impossible_names_the_link() {
 
 /// The `<collision>...</collision>` element of `link`.
 fn collision_block(link: &str) -> &'static str {
-    let start = URDF.find(&format!("<collision name=\"{link}_capsule\">")).unwrap_or(0);
-    let len = URDF[start..].find("</collision>").unwrap_or(0) + "</collision>".len();
-    &URDF[start..start + len]
+    element_block("collision", &format!("{link}_capsule"))
 }
 
 #[test]
