@@ -185,7 +185,8 @@ def test_disk_full_during_the_episode(tmp_path) -> None:
     metrics = json.loads((out / "base.metrics.json").read_text())
     assert "File too large" in metrics["error"]
     assert 0 < metrics["steps"] < 1000  # the episode stopped when the recording could not grow
-    assert (out / "base.mcap").stat().st_size <= 60000
+    # a recording that could not be completed keeps its .partial name (nscbf recover rebuilds it)
+    assert not (out / "base.mcap").exists() and (out / "base.mcap.partial").stat().st_size <= 60000
 
 
 # ---- the command line ----------------------------------------------------------------------------

@@ -154,3 +154,27 @@ def test_a_file_that_is_not_mcap_is_an_error_naming_it(tmp_path, content) -> Non
 def test_a_missing_file_is_an_error_naming_it(tmp_path) -> None:
     with pytest.raises(RecordingError, match="none.mcap: cannot open"):
         read_recording(tmp_path / "none.mcap")
+
+
+def test_a_runner_recording_is_self_contained_and_every_channel_foxglove_readable(episode) -> None:
+    """The URDF and the scenario are attachments (byte for byte), the metrics are the last message on
+    /metrics, and every schema (protobuf and the JSON one of /metrics) passes Foxglove's readers' rules."""
+    from mcap.reader import make_reader
+    from test_recording import assert_foxglove_readable
+
+    counts = assert_foxglove_readable(episode.mcap_path)
+    assert counts["/metrics"] == 1 and counts["/truth"] == counts["/safety"] == episode.metrics["steps"]
+    scenario = Path(episode.metrics["scenario_file"])
+    with open(episode.mcap_path, "rb") as f:
+        reader = make_reader(f)
+        attachments = {a.name: (a.media_type, a.data) for a in reader.iter_attachments()}
+        (last,) = list(reader.iter_messages(topics=["/metrics"]))
+        end = reader.get_summary().statistics.message_end_time
+    assert attachments == {"panda.urdf": ("application/xml", (REPO / "models" / "panda.urdf").read_bytes()),
+                           scenario.name: ("application/toml", scenario.read_bytes())}
+    assert last[2].log_time == end
+    written = json.loads(episode.metrics_path.read_text())
+    message = json.loads(last[2].data)
+    assert message["qp_active_intervals"] == [{"start": a, "end": b} for a, b in written["qp_active_intervals"]]
+    for key in set(written) - {"qp_active_intervals", "main_task_deviation_m", "main_task_deviation_rad"}:
+        assert message[key] == written[key], key

@@ -2,13 +2,14 @@
 
 Exit codes: 0 success, 1 an episode failed (the recording ends with an error /log entry), 2 bad input
 (scenario file, key or argument; nothing is written). Errors go to stderr as `nscbf: error: ...`.
-Subcommands: run, check (the regression gate), report (figures from recordings), campaign
-(randomized families: sample, run, report, replay, search).
+Subcommands: run, check (the regression gate), report (figures from recordings), recover (rebuild a
+killed run's recording), campaign (randomized families: sample, run, report, replay, search).
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from typing import Any, Callable, NoReturn, Sequence
 
@@ -24,18 +25,22 @@ is recorded to MCAP (open it in Foxglove) with ground-truth metrics in JSON."""
 
 EPILOG = """\
 exit codes: 0 success, 1 an episode failed or `check` found a metric out of bounds, 2 bad input
-(file, key or argument).
+(file, key or argument), 130/143/129 interrupted by SIGINT (Ctrl-C)/SIGTERM/SIGHUP.
 Run `nscbf run --help` for what a run writes."""
 
 RUN_DESCRIPTION = """\
 Run a scenario closed-loop and record it.
 
 Writes, for one variant:
-  DIR/<name>.mcap           the recording: /tf, /scene, /joint_states, /controller, /safety, /truth, /log
+  DIR/<name>.mcap           the recording: /tf, /scene, /joint_states, /controller, /safety, /truth, /log,
+                            /metrics; the URDF and the scenario attached (open it in Foxglove)
   DIR/<name>.metrics.json   metrics on MuJoCo's true state (h_min, d_min_m, ttc_s, qp_active_intervals, ...)
 and for --variant all, DIR/<name>-<variant>.mcap and DIR/<name>-<variant>.metrics.json for each of
 no_qp, ns_qp and no_ns, plus main_task_deviation_m/_rad of each against no_qp.
-<name> is the scenario's [scenario] name. Existing files of the same name are replaced.
+<name> is the scenario's [scenario] name. Existing files of the same name are replaced: the old metrics
+file is removed at the start, the recording is written as DIR/<name>.mcap.partial and renamed once
+complete (a killed run leaves the .partial file, at most 100 ms of simulated time short: see
+`nscbf recover`).
 
 Variants: ns_qp = the method (safety QP varies null-space stiffness and damping); no_qp = constant
 null-space stiffness and damping; no_ns = no null-space torque at all."""
@@ -46,7 +51,9 @@ error: the recording ends with an error /log entry and the metrics file has an "
 2 bad input (unreadable or invalid scenario, unknown key, q0 outside the joint limits, bad
 controller setting, bad argument, an --out folder that cannot be written or holds a folder named like
 an output file), reported before anything is written. A recording that cannot be written during the
-episode (disk full) is exit 1, with the error in the metrics file when it can still be written."""
+episode (disk full) is exit 1, with the error in the metrics file when it can still be written.
+Ctrl-C, SIGTERM or SIGHUP end the episode with complete files ("error": "interrupted" in the metrics)
+and exit 130, 143 or 129."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -104,7 +111,14 @@ def _add_campaign(sub: Any) -> None:
     add_campaign_parser(sub)
 
 
+def _add_recover(sub: Any) -> None:
+    from nscbf.recover import add_recover_parser
+
+    add_recover_parser(sub)
+
+
 SUBCOMMANDS: dict[str, Callable[[Any], None]] = {"run": _add_run, "check": _add_check, "report": _add_report,
+                                                 "recover": _add_recover,
                                                   "campaign": _add_campaign}
 
 SUMMARY_COLUMNS = (
@@ -154,10 +168,35 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Interrupted(KeyboardInterrupt):
+    """SIGTERM or SIGHUP (what `timeout`, CI and schedulers send, or a closed terminal), raised like Ctrl-C
+    so that an episode ends the same way: a complete recording and metrics with "error": "interrupted"."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_interrupted(signum: int, frame: object) -> None:
+    raise Interrupted(signum)
+
+
+def _install_signal_handlers() -> None:
+    for name in ("SIGTERM", "SIGHUP"):
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), _raise_interrupted)
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        return  # e.g. a background job: keep ignoring Ctrl-C as the shell asked
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit code (console script `nscbf`, and `python -m nscbf`)."""
-    args = build_parser().parse_args(argv)
+    """Entry point; returns the exit code (console script `nscbf`, and `python -m nscbf`). An interrupt at
+    any point (Ctrl-C, SIGTERM, SIGHUP) prints one line and exits 128 + the signal's number (130, 143,
+    129), after the episode running has completed its files."""
     try:
+        _install_signal_handlers()
+        args = build_parser().parse_args(argv)
         return int(args.func(args))
     except ScenarioError as e:
         print(f"nscbf: error: {e}", file=sys.stderr)
@@ -165,9 +204,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as e:  # an output that failed after the checks (e.g. the disk filled up)
         print(f"nscbf: error: {e}", file=sys.stderr)
         return EXIT_FAILED
-    except KeyboardInterrupt:
-        print("nscbf: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        signum = getattr(e, "signum", signal.SIGINT)
+        print(f"nscbf: interrupted ({signal.Signals(signum).name})", file=sys.stderr)
+        return 128 + int(signum)
 
 
 if __name__ == "__main__":

@@ -36,6 +36,9 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from nscbf.errors import NscbfError
 
+#: Suffix of a recording being written: the runner renames <stem>.mcap.partial to <stem>.mcap once complete.
+PARTIAL_SUFFIX = ".partial"
+
 #: Column of every decoded topic: the tick's simulation time k * dt (s), k from the log time and dt from
 #: the metadata record "metrics" (the runner's own time grid, bit for bit); log time / 1e9 without it.
 TICK_TIME = "t"

@@ -10,7 +10,15 @@ Per tick k (t = k dt):
   6. plant.step(tau): mj_step2 integrates to t + dt (PlantError on any MuJoCo warning)
 
 All input is checked (scenario, URDF, q0, controller settings, variant, output folder) before any file is
-written. Metrics files are written atomically (temporary file + rename).
+written. The output lifecycle of an episode <stem>:
+  - the previous run's <stem>.metrics.json is removed first (it must never sit beside a newer recording);
+  - the recording is written as <stem>.mcap.partial (the URDF and the scenario as attachments, chunks
+    written out at least every 100 ms of simulated time), a final /metrics message, then it is renamed
+    to <stem>.mcap once complete: a <stem>.mcap is always a complete file, a .partial one a killed run
+    (`nscbf recover` rebuilds it);
+  - then <stem>.metrics.json, atomically (temporary file + rename).
+An interrupt (Ctrl-C, or SIGTERM/SIGHUP through the CLI) ends the episode the same way, with
+"error": "interrupted", and is raised again once the files are complete.
 """
 
 from __future__ import annotations
@@ -18,7 +26,9 @@ from __future__ import annotations
 import json
 import os
 import platform
+import signal
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,6 +42,7 @@ import nscbf
 from nscbf import scenario as scn
 from nscbf.errors import EpisodeError, PlantError, ScenarioError
 from nscbf.metrics import barrier, compute_metrics, json_ready, main_task_deviation
+from nscbf.recording import PARTIAL_SUFFIX
 from nscbf.plant import BoxGeom, Plant
 from nscbf.trajectory import Trajectory, quat_from_matrix, quat_from_rpy
 
@@ -83,7 +94,9 @@ def prepare(scenario_path: str | Path, variant: str, out_dir: str | Path) -> Pre
 
 
 #: what an episode named <stem> writes into the output folder
-OUTPUT_SUFFIXES = (".mcap", ".metrics.json")
+OUTPUT_SUFFIXES = (".mcap", ".metrics.json", ".mcap.partial")
+#: the metrics JSON channel written last into every recording
+METRICS_TOPIC = "/metrics"
 
 
 def check_output(out: Path, stems: list[str]) -> None:
@@ -254,32 +267,35 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
     series["ref_position"][:] = ref.position
     series["ref_quat"][:] = ref.quat
 
-    mcap_path = metrics_path = None
+    mcap_path = metrics_path = partial_path = None
     recorder: Any = _NoRecording()
     if record:
         out_dir = Path(out_dir or ".")
         out_dir.mkdir(parents=True, exist_ok=True)
         mcap_path = out_dir / f"{stem}.mcap"
+        partial_path = mcap_path.with_name(mcap_path.name + PARTIAL_SUFFIX)
         metrics_path = out_dir / f"{stem}.metrics.json"
-        recorder = nscbf.Recorder(str(mcap_path), model, metadata(sc, variant, links, controller, model, safety_distance))
-
-    q0 = np.asarray(sc.robot.q0, dtype=float)
-    plant.reset(q0, head.position[0], head.linear_velocity[0])
-    controller.reset(q0)
+        metrics_path.unlink(missing_ok=True)  # stale: it would describe the previous run
+        recorder = nscbf.Recorder(str(partial_path), model,
+                                  metadata(sc, variant, links, controller, model, safety_distance))
     obstacles = np.zeros((1, 7))
     obstacles[0, 6] = sc.head.radius
     visual_every = max(1, round(sc.control_rate_hz / VISUAL_RATE_HZ))
-    recorder.log(0.0, "info", f"episode start: scenario {sc.name} ({sc.path}), variant {variant}, "
-                 f"{n} ticks at {sc.control_rate_hz} Hz, seed {sc.seed}")
-
     error: str | None = None
-    interrupted = False
+    interrupted: KeyboardInterrupt | None = None
     done = 0
     prev_active = prev_infeasible = False
     wall0 = time.perf_counter()
     bar = tqdm(total=n, unit="tick", desc=f"{sc.name}/{variant}", disable=not progress or n < 2000,
                mininterval=0.5, leave=False)
-    try:
+    try:  # from the file's creation on, every way out completes it
+        if record:
+            attach_inputs(recorder, sc)
+        q0 = np.asarray(sc.robot.q0, dtype=float)
+        plant.reset(q0, head.position[0], head.linear_velocity[0])
+        controller.reset(q0)
+        recorder.log(0.0, "info", f"episode start: scenario {sc.name} ({sc.path}), variant {variant}, "
+                     f"{n} ticks at {sc.control_rate_hz} Hz, seed {sc.seed}")
         for k in range(n):
             t = float(t_grid[k])
             plant.begin_tick(head.position[k], head.linear_velocity[k])
@@ -317,26 +333,13 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
         error = str(e)
     except OSError as e:  # the recording cannot be written (disk full, file too large, I/O error)
         error = f"recording failed: {e}"
-    except KeyboardInterrupt:
-        interrupted = True
-        error = "interrupted"
+    except KeyboardInterrupt as e:
+        interrupted, error = e, "interrupted"
     finally:
         bar.close()
     wall = time.perf_counter() - wall0
 
     t_end = done * sc.dt
-    try:
-        if error is not None:
-            recorder.log(t_end, "error", f"episode failed: {error}")
-        recorder.log(t_end, "info", f"episode end after {done} ticks ({wall:.2f} s wall)"
-                     + ("" if error is None else " with an error"))
-    except OSError as e:  # after a write error the /log entry may not fit either
-        error = error or f"recording failed: {e}"
-    try:
-        recorder.close()
-    except OSError as e:
-        error = error or f"recording failed when closing it: {e}"
-
     series = {k: v[:done] for k, v in series.items()}
     metrics: dict[str, Any] = {"scenario": sc.name, "variant": variant, "seed": sc.seed,
                                "scenario_file": str(sc.path)}
@@ -351,20 +354,110 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
     metrics["links"] = links
     if error is not None:
         metrics["error"] = error
-    if metrics_path is not None:
+    # A signal from here on must not leave half-written files: the remaining steps take milliseconds.
+    with _signals_deferred():
         try:
-            write_json_atomic(metrics_path, metrics)
+            if error is not None:
+                recorder.log(t_end, "error", f"episode failed: {error}")
+            recorder.log(t_end, "info", f"episode end after {done} ticks ({wall:.2f} s wall)"
+                         + ("" if error is None else " with an error"))
+            if record:
+                log_metrics(recorder, t_end, metrics)
+        except OSError as e:  # after a write error the /log entry may not fit either
+            error = error or f"recording failed: {e}"
+        try:
+            recorder.close()
+            if partial_path is not None and mcap_path is not None:
+                os.replace(partial_path, mcap_path)
         except OSError as e:
-            error = f"{error + '; ' if error else ''}the metrics file {metrics_path} could not be written: {e}"
-    if interrupted:
-        raise KeyboardInterrupt
+            error = error or f"recording failed when closing it: {e}"
+        if error is not None:
+            metrics["error"] = error
+        if metrics_path is not None:
+            try:
+                write_json_atomic(metrics_path, metrics)
+            except OSError as e:
+                error = f"{error + '; ' if error else ''}the metrics file {metrics_path} could not be written: {e}"
+    if interrupted is not None:
+        raise interrupted
     return EpisodeResult(variant, mcap_path, metrics_path, metrics, series, error)
+
+
+def attach_inputs(recorder: Any, sc: scn.Scenario) -> None:
+    """The URDF and the scenario file as MCAP attachments: the recording is self-contained."""
+    recorder.attach(Path(sc.robot.urdf).name, "application/xml", 0.0, Path(sc.robot.urdf).read_bytes())
+    recorder.attach(Path(sc.path).name, "application/toml", 0.0, sc.text.encode())
+
+
+def metrics_message(metrics: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The metrics as a /metrics message and its JSON schema, in the form Foxglove's JSON-Schema reader
+    takes: intervals ([start, end] pairs) become {start, end} objects; a null (no value) keeps the
+    type its key has when it is set."""
+    doc = json_ready(metrics)
+    props: dict[str, Any] = {}
+    for key, value in list(doc.items()):
+        if key.endswith("_intervals"):
+            doc[key] = [{"start": a, "end": b} for a, b in value or []]
+            props[key] = {"type": "array", "items": {"type": "object", "properties": {
+                "start": {"type": "number"}, "end": {"type": "number"}}}}
+        elif isinstance(value, list):
+            item = "string" if value and all(isinstance(v, str) for v in value) else "number"
+            props[key] = {"type": "array", "items": {"type": item}}
+        elif isinstance(value, bool):
+            props[key] = {"type": "boolean"}
+        elif isinstance(value, str):
+            props[key] = {"type": "string"}
+        else:  # numbers, and null for a number that has no value (e.g. ttc_s with no approach)
+            props[key] = {"type": "number"}
+    schema = {"title": "nscbf.Metrics", "type": "object", "properties": props,
+              "description": "The episode's metrics on MuJoCo's true state, as in <stem>.metrics.json (without "
+                             "main_task_deviation_*, which needs the other variants' runs)."}
+    return doc, schema
+
+
+def log_metrics(recorder: Any, t: float, metrics: dict[str, Any]) -> None:
+    """The final /metrics message."""
+    doc, schema = metrics_message(metrics)
+    recorder.register_json_channel(METRICS_TOPIC, "nscbf.Metrics", json.dumps(schema))
+    recorder.log_json(METRICS_TOPIC, t, json.dumps(doc, allow_nan=False))
+
+
+class _signals_deferred:
+    """Holds SIGINT (and SIGTERM/SIGHUP where the CLI routes them to KeyboardInterrupt) while the episode's
+    files are completed; a signal that came meanwhile is raised at the end, as a KeyboardInterrupt."""
+
+    SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+    def __enter__(self) -> _signals_deferred:
+        self.pending: int | None = None
+        self.saved: dict[int, Any] = {}
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                if signal.getsignal(s) in (signal.SIG_IGN, signal.SIG_DFL, None):
+                    continue  # not turned into an exception: nothing to defer
+                self.saved[s] = signal.signal(s, self._hold)
+        return self
+
+    def _hold(self, signum: int, frame: Any) -> None:
+        self.pending = self.pending or signum
+
+    def __exit__(self, *exc: object) -> None:
+        for s, handler in self.saved.items():
+            signal.signal(s, handler)
+        if self.pending is not None:
+            handler = self.saved.get(self.pending)
+            if callable(handler):
+                handler(self.pending, None)  # raises as the signal would have
+            raise KeyboardInterrupt
 
 
 class _NoRecording:
     """Stands in for the Recorder when an episode records nothing (record=False)."""
 
     def log(self, t: float, level: str, message: str) -> None:
+        pass
+
+    def attach(self, name: str, media_type: str, t: float, data: bytes) -> None:
         pass
 
     def close(self) -> None:
