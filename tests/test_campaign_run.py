@@ -78,6 +78,13 @@ def test_campaign_runs_end_to_end_and_its_report_renders(campaign: Path, capsys:
     assert read_recording(next(rec.glob("*.mcap"))).metadata["scenario"]["name"] == worst["episode"]
     replayed = __import__("json").loads(next(rec.glob("*.metrics.json")).read_text())
     assert replayed["h_min"] == worst["h_min"] and replayed["d_min_m"] == worst["d_min_m"]
+    # --record worst:1 records every variant of that same episode
+    from nscbf.campaign.engine import record_worst
+
+    lowest = min(rows, key=lambda r: r["h_min"])  # of any variant
+    paths = record_worst(campaign, 1, progress=False)
+    assert sorted(p.name for p in paths) == sorted(f"{lowest['episode']}-{v}.mcap" for v in ("no_qp", "ns_qp"))
+    assert all(p.parent == campaign / "recordings" for p in paths)
 
 
 def test_ray_local_cluster_gives_the_same_rows_as_the_local_pool(campaign: Path, tmp_path: Path) -> None:

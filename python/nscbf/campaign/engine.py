@@ -129,14 +129,25 @@ def run_campaign(family_path: str | Path, episodes: int, variants: Sequence[str]
 
 
 def load_campaign_family(out_dir: Path) -> fam.Family:
-    """The family a campaign folder was run with (its copy in DIR, paths anchored where it was run from)."""
+    """The family a campaign folder was run with: its copy in DIR, with relative paths (robot.urdf)
+    anchored where the family file was when it ran, or, for a folder moved to another checkout, at the
+    same file (same sha256) under ./scenarios/families/."""
     meta, _ = read(out_dir)
     copy = out_dir / FAMILY_COPY
     try:
         text = copy.read_text(encoding="utf-8")
     except OSError as e:
         raise ScenarioError(f"{copy}: cannot read the campaign's family: {e.strerror or e}") from None
-    return fam.loads(text, Path(meta.get("family_path") or copy))
+    ran_at = Path(meta.get("family_path") or copy)
+    for anchor in (ran_at, Path("scenarios") / "families" / ran_at.name):
+        try:
+            if anchor.read_text(encoding="utf-8") == text:
+                return fam.loads(text, anchor)
+        except OSError:
+            continue
+    raise ScenarioError(f"{copy}: the family file it was run with ({ran_at}) is not there or has changed, and "
+                        f"scenarios/families/{ran_at.name} is not the same file: its relative paths cannot be "
+                        "resolved")
 
 
 def replay(out_dir: str | Path, index: int, variant: str, rec_dir: str | Path, progress: bool = True) -> Any:
