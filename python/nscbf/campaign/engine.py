@@ -129,9 +129,9 @@ def run_campaign(family_path: str | Path, episodes: int, variants: Sequence[str]
 
 
 def load_campaign_family(out_dir: Path) -> fam.Family:
-    """The family a campaign folder was run with: its copy in DIR, with relative paths (robot.urdf)
-    anchored where the family file was when it ran, or, for a folder moved to another checkout, at the
-    same file (same sha256) under ./scenarios/families/."""
+    """The family a campaign folder was run with: the text of its copy in DIR (so that episodes sample
+    as they ran), with relative paths (robot.urdf) anchored where the family file was when it ran, or,
+    for a folder moved to another checkout, at ./scenarios/families/<same name>."""
     meta, _ = read(out_dir)
     copy = out_dir / FAMILY_COPY
     try:
@@ -140,14 +140,10 @@ def load_campaign_family(out_dir: Path) -> fam.Family:
         raise ScenarioError(f"{copy}: cannot read the campaign's family: {e.strerror or e}") from None
     ran_at = Path(meta.get("family_path") or copy)
     for anchor in (ran_at, Path("scenarios") / "families" / ran_at.name):
-        try:
-            if anchor.read_text(encoding="utf-8") == text:
-                return fam.loads(text, anchor)
-        except OSError:
-            continue
-    raise ScenarioError(f"{copy}: the family file it was run with ({ran_at}) is not there or has changed, and "
-                        f"scenarios/families/{ran_at.name} is not the same file: its relative paths cannot be "
-                        "resolved")
+        if anchor.is_file():
+            return fam.loads(text, anchor)
+    raise ScenarioError(f"{copy}: neither the family file it was run with ({ran_at}) nor "
+                        f"scenarios/families/{ran_at.name} is there to anchor its relative paths")
 
 
 def replay(out_dir: str | Path, index: int, variant: str, rec_dir: str | Path, progress: bool = True) -> Any:
