@@ -1,7 +1,7 @@
 """Campaign throughput: episodes per hour of a family on 1 local worker, K local workers and Ray local,
 each measured in the same run on the same episodes (fresh folders), with the ratio against 1 worker.
-The machine's load average is printed beside them: on a shared machine the absolute numbers move,
-the ratios less. Not a test.
+The machine's load average and the local workers' CPU seconds per episode are printed beside them: on
+a shared machine the wall-clock numbers move with the others' load, the CPU time much less. Not a test.
 
     python -m nscbf.campaign.bench [FAMILY] [--episodes N] [--workers K] [--variants ns_qp,no_qp]
 """
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import sys
 import tempfile
 import time
@@ -35,16 +36,26 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for i, (name, kw) in enumerate(configs):
             load0 = os.getloadavg()[0]
+            cpu0 = _children_cpu()
             t0 = time.perf_counter()
             res = run_campaign(args.family, args.episodes, variants, Path(tmp) / str(i), progress=False, **kw)
             wall = time.perf_counter() - t0  # includes pool or Ray start-up, as a user sees it
-            rows.append((name, wall, args.episodes / wall * 3600, load0, res["failed"]))
+            # CPU of the local pool's workers (Ray's workers are not our children: not counted)
+            cpu = (_children_cpu() - cpu0) / args.episodes if "ray" not in kw else None
+            rows.append((name, wall, args.episodes / wall * 3600, load0, res["failed"], cpu))
     print(f"family {args.family}: {args.episodes} episodes x {len(variants)} variants ({', '.join(variants)}) "
           f"per configuration, {os.cpu_count()} cores")
-    print(f"{'configuration':<26} {'wall s':>8} {'episodes/h':>11} {'vs 1 worker':>12} {'load avg':>9} {'failed':>7}")
-    for name, wall, rate, load, failed in rows:
-        print(f"{name:<26} {wall:>8.1f} {rate:>11.0f} {rate / rows[0][2]:>11.2f}x {load:>9.2f} {failed:>7}")
+    print(f"{'configuration':<26} {'wall s':>8} {'episodes/h':>11} {'vs 1 worker':>12} {'load avg':>9} {'failed':>7} "
+          f"{'CPU s/episode':>14}")
+    for name, wall, rate, load, failed, cpu in rows:
+        print(f"{name:<26} {wall:>8.1f} {rate:>11.0f} {rate / rows[0][2]:>11.2f}x {load:>9.2f} {failed:>7} "
+              f"{'-' if cpu is None else f'{cpu:.2f}':>14}")
     return 0
+
+
+def _children_cpu() -> float:
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
 
 
 if __name__ == "__main__":

@@ -38,11 +38,11 @@ def add_campaign_parser(sub: Any) -> None:
     s.set_defaults(func=_cmd_sample)
 
     r = csub.add_parser("run", help="run N episodes of a family per variant into DIR/results.parquet",
-                        description="Run episodes 0..N-1 of FAMILY for each variant, metrics only (no MCAP), "
-                                    "into DIR/results.parquet (one row per episode x variant: index, sampled "
-                                    "parameters, every metric, error). The table is rewritten every few seconds; "
-                                    "a killed or interrupted campaign resumes with the same command and runs only "
-                                    "the missing rows (a larger N extends it).",
+                        description="Run episodes 0..N-1 of FAMILY for each variant, metrics only (no MCAP),\n"
+                                    "into DIR/results.parquet (one row per episode x variant: index, sampled\n"
+                                    "parameters, every metric, error). The table is rewritten every few seconds;\n"
+                                    "a killed or interrupted (Ctrl-C, SIGTERM) campaign resumes with the same\n"
+                                    "command and runs only the missing rows (a larger N extends it).",
                         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     r.add_argument("family", metavar="FAMILY", help="family file")
     r.add_argument("--episodes", type=int, required=True, metavar="N", help="episodes per variant")
@@ -50,7 +50,7 @@ def add_campaign_parser(sub: Any) -> None:
                    help="comma-separated, from ns_qp, no_qp, no_ns (default: ns_qp,no_qp)")
     backend = r.add_mutually_exclusive_group()
     backend.add_argument("--workers", type=int, metavar="K",
-                         help="local worker processes (default: the number of cores); with --ray local, its CPUs")
+                         help="local worker processes (default: the number of cores)")
     backend.add_argument("--ray", metavar="ADDRESS",
                          help="run on Ray: 'local' starts Ray on this machine, anything else joins that cluster "
                               "('auto', 'HOST:6379', 'ray://HOST:10001')")

@@ -87,6 +87,8 @@ class Store:
 def read(out_dir: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """(metadata, rows) of DIR/results.parquet; ScenarioError when it is missing or unreadable."""
     path = Path(out_dir) / RESULTS
+    if not path.is_file():
+        raise ScenarioError(f"{path}: no campaign results here (`nscbf campaign run ... --out {out_dir}` writes them)")
     try:
         table = pq.read_table(path)
     except (OSError, pa.ArrowException) as e:
