@@ -43,8 +43,12 @@ def run_index(family_text: str, family_path: str, index: int, variants: Sequence
     params = {f"param.{k}": v for k, v in smp.params.items()}
     params.update({f"reject.{k}": v for k, v in smp.rejections.items()})
     stem = (lambda v: f"{smp.scenario.name}-{v}") if record_dir else None
-    results = run_variants(smp.scenario, [v for v in ALL_ORDER if v in variants], record_dir, progress=False,
-                           stem=stem, record=record_dir is not None)
+    try:
+        results = run_variants(smp.scenario, [v for v in ALL_ORDER if v in variants], record_dir, progress=False,
+                               stem=stem, record=record_dir is not None)
+    except NscbfError as e:  # refused before it ran (runner.episode_parts), e.g. a singular start posture
+        return [{**base, "variant": v, "episode_seed": smp.scenario.seed, **params, "error": f"episode: {e}"}
+                for v in emit]
     rows = []
     for res in results:
         if res.variant not in emit:

@@ -301,9 +301,11 @@ def loads(text: str, path: Path) -> Family:
     family = Family(path=path, text=text, name=name, description=description, seed=seed, base=base,
                     params=tuple(params), start=start, task=task, head=head, expect=expect)
     # a family whose episodes cannot be valid scenarios fails here, not mid-campaign
+    from nscbf.runner import episode_parts
+
     first = sample(family, 0)
     for v in scn.VARIANTS:
-        scn.make_controller(first.scenario, model, v)  # the native side judges the [controller] table
+        episode_parts(first.scenario, v)  # the validation every episode passes (controller, plant, ...)
     return family
 
 
