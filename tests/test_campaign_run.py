@@ -126,7 +126,10 @@ def test_sigterm_stops_a_campaign_cleanly(tmp_path: Path) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "nscbf", "campaign", "run", str(TINY), "--episodes", "50",
                              "--workers", "1", "--out", str(out), "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(6)
+    deadline = time.monotonic() + 120
+    while not (out / "results.parquet").exists():  # rows have come in (the first flush)
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.2)
     proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stderr
