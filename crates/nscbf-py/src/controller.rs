@@ -3,14 +3,13 @@
 
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion};
 use numpy::PyArray1;
-use pyo3::exceptions::PyRuntimeError;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
 use nscbf_control::{ControlInput, Controller, ControllerSettings, Obstacle, TaskReference};
 
 use crate::convert::{matrix, obstacles_into, to_py_vector, unit_quaternion, vector, vector3};
-use crate::error::{control_error, guard, settings_error, value_error};
+use crate::error::{control_error, guard, internal_error, settings_error, value_error};
 use crate::model::PyRobotModel;
 
 /// A numpy float64 vector returned to Python.
@@ -107,9 +106,9 @@ impl PyController {
         // Straight from the serde structs to Python objects (no JSON text in between: this runs every tick).
         let tel = self.inner.telemetry();
         let to_dict = |v: Result<Bound<'py, PyAny>, pythonize::PythonizeError>| -> PyResult<Bound<'py, PyDict>> {
-            v.map_err(|e| PyRuntimeError::new_err(format!("telemetry conversion failed: {e}")))?
+            v.map_err(|e| internal_error("telemetry conversion failed", e))?
                 .cast_into::<PyDict>()
-                .map_err(|e| PyRuntimeError::new_err(format!("telemetry is not a dict: {e}")))
+                .map_err(|e| internal_error("telemetry is not a dict", e))
         };
         let merged = to_dict(pythonize::pythonize(py, tel.nominal))?;
         let safety = to_dict(pythonize::pythonize(py, tel.safety))?;

@@ -10,10 +10,9 @@ use numpy::{
     PyArray1, PyArray2, PyArrayDescrMethods, PyReadonlyArray, PyUntypedArray, PyUntypedArrayMethods,
     ToPyArray,
 };
-use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
 
-use crate::error::value_error;
+use crate::error::{type_error, value_error};
 
 /// What `obj` is, for an error message: "a float32 array of shape (7, 1)", "a list", ...
 fn describe(obj: &Bound<'_, PyAny>) -> String {
@@ -43,10 +42,10 @@ pub(crate) fn float_array<'py, D: Dimension>(
 ) -> PyResult<PyReadonlyArray<'py, f64, D>> {
     let expected = || format!("{name}: expected a float64 array of shape {shape}, got {}", describe(obj));
     let Ok(untyped) = obj.cast::<PyUntypedArray>() else {
-        return Err(PyTypeError::new_err(expected()));
+        return Err(type_error(expected()));
     };
     if !untyped.dtype().is_equiv_to(&numpy::dtype::<f64>(obj.py())) {
-        return Err(PyTypeError::new_err(expected()));
+        return Err(type_error(expected()));
     }
     if D::NDIM.is_some_and(|n| n != untyped.ndim()) {
         return Err(value_error(expected()));

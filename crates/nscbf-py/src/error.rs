@@ -5,7 +5,7 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use nscbf_control::{ControlError, SettingsError};
 use nscbf_record::RecordError;
 use pyo3::create_exception;
-use pyo3::exceptions::{PyOSError, PyRuntimeError, PyValueError};
+use pyo3::exceptions::{PyOSError, PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 
 create_exception!(_native, ModelError, PyValueError, "A URDF that cannot be loaded or fails validation.");
@@ -18,6 +18,16 @@ pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
 /// Bad input from Python (wrong shape, NaN, unknown key): ValueError with the message as given.
 pub(crate) fn value_error(msg: impl Into<String>) -> PyErr {
     PyValueError::new_err(msg.into())
+}
+
+/// An argument of the wrong kind (a list where a float64 array is expected, another dtype): TypeError.
+pub(crate) fn type_error(msg: impl Into<String>) -> PyErr {
+    PyTypeError::new_err(msg.into())
+}
+
+/// A failure inside the bindings themselves (not the caller's input): RuntimeError.
+pub(crate) fn internal_error(what: &str, e: impl std::fmt::Display) -> PyErr {
+    PyRuntimeError::new_err(format!("{what}: {e}"))
 }
 
 /// Runs `f` and turns a Rust panic into a RuntimeError, so that no panic ever crosses into Python.
