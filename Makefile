@@ -8,7 +8,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 OUT ?= recordings
 SCENARIO ?= scenarios/join_boxes.toml
 
-.PHONY: setup build run test test-rs test-py check bench fuzz clean
+.PHONY: setup build run test test-rs test-py check bench traces fuzz clean
 
 setup: build
 
@@ -36,8 +36,16 @@ test-py: setup
 check: setup
 	$(VENV)/bin/nscbf check --quiet
 
-bench: setup
-	cargo bench --workspace
+# Controller traces for the Rust tick timer (crates/nscbf-control/benches/tick_trace.rs), rewritten every
+# time: the timer checks that its replay commands the recorded torque, which only holds for this build.
+TRACE_SCENARIOS := join_boxes stress_fast_head
+traces: setup
+	@mkdir -p target/traces
+	for s in $(TRACE_SCENARIOS); do $(PY) -m nscbf.trace scenarios/$$s.toml target/traces/$$s.trace || exit 1; done
+
+# Figures and how to read them: docs/performance.md.
+bench: setup traces
+	cargo bench --workspace --locked
 	$(PY) -m nscbf.bench
 
 # The long fuzz run (the short one is part of `make test`): proptest targets (URDF loading, the control

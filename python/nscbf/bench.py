@@ -4,11 +4,15 @@ controller, no recording, no ground truth). Ratios, not absolute times, are what
 between machines and runs; nothing here is a pass/fail test.
 
     python -m nscbf.bench [SCENARIO] [--repeat N]
+
+The tick itself is timed without Python by the Rust tick timer (crates/nscbf-control/benches/tick_trace.rs);
+docs/performance.md has both.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import tempfile
 import time
@@ -35,26 +39,40 @@ def bare_plant_ticks_per_s(sc: scn.Scenario) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def _spread(values: list[float]) -> str:
+    v = sorted(values)
+    return f"{statistics.median(v):.3f} [{v[0]:.3f}-{v[-1]:.3f}]"
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m nscbf.bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scenario", nargs="?", default="scenarios/join_boxes.toml")
-    p.add_argument("--repeat", type=int, default=3, help="runs of each measurement; the best is kept")
+    p.add_argument("--repeat", type=int, default=3,
+                   help="rounds; each round measures the bare plant and then every variant, and a variant's "
+                   "ratio is taken against the bare plant of its own round (default 3)")
     args = p.parse_args(argv)
+    if args.repeat < 1:
+        p.error("--repeat must be >= 1")
     sc = scn.load(args.scenario)
-    base = max(bare_plant_ticks_per_s(sc) for _ in range(args.repeat))
-    rows = [("bare plant (baseline)", base)]
+    names = ["bare plant (baseline)"] + [f"episode {v} (controller + truth + recording)" for v in scn.VARIANTS]
+    rates: dict[str, list[float]] = {n: [] for n in names}
+    ratios: dict[str, list[float]] = {n: [] for n in names}
     with tempfile.TemporaryDirectory() as tmp:
-        for variant in scn.VARIANTS:
-            best = 0.0
-            for _ in range(args.repeat):
+        for _ in range(args.repeat):
+            base = bare_plant_ticks_per_s(sc)
+            round_rates = [base]
+            for variant in scn.VARIANTS:
                 res = run_episode(sc, variant, Path(tmp), progress=False)
-                best = max(best, res.metrics["steps"] / res.metrics["wall_s"])
-            rows.append((f"episode {variant} (controller + truth + recording)", best))
-    print(f"scenario {sc.name}: {sc.steps} ticks, best of {args.repeat}")
-    print(f"{'what':<52} {'ticks/s':>10} {'vs baseline':>12}")
-    for name, rate in rows:
-        print(f"{name:<52} {rate:>10.0f} {rate / base:>11.3f}x")
+                round_rates.append(res.metrics["steps"] / res.metrics["wall_s"])
+            for n, r in zip(names, round_rates):
+                rates[n].append(r)
+                ratios[n].append(r / base)
+    print(f"scenario {sc.name}: {sc.steps} ticks, {args.repeat} rounds; median [min-max] over the rounds")
+    print(f"{'what':<52} {'ticks/s':>24} {'vs bare plant of its round':>28}")
+    for n in names:
+        r = sorted(rates[n])
+        print(f"{n:<52} {statistics.median(r):>8.0f} [{r[0]:.0f}-{r[-1]:.0f}] {_spread(ratios[n]):>28}")
     return 0
 
 

@@ -243,11 +243,13 @@ def metadata(sc: scn.Scenario, variant: str, links: list[str], controller: Any, 
 
 
 def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, progress: bool = True,
-                stem: str | None = None, sensor: Sensor | None = None, record: bool = True) -> EpisodeResult:
+                stem: str | None = None, sensor: Sensor | None = None, record: bool = True,
+                step_trace: Any = None) -> EpisodeResult:
     """One closed-loop episode. Writes OUT/<stem>.mcap and OUT/<stem>.metrics.json. A failure during the
     episode is logged in the recording, stored in the result's `error` and in the metrics file
     (`error` key); it does not raise. With record=False it writes nothing (out_dir is unused) and only
-    returns the metrics and series: campaigns run thousands of episodes this way."""
+    returns the metrics and series: campaigns run thousands of episodes this way. `step_trace`
+    (nscbf.trace.StepTrace) collects every controller call for the Rust tick timer."""
     stem = stem or sc.name
     model, controller, plant = episode_parts(sc, variant)
     sensor = sensor or Sensor()
@@ -308,6 +310,9 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
                                       ref.angular_velocity[k], obstacles)
             except (ValueError, RuntimeError) as e:
                 raise EpisodeError(f"t = {t:.3f} s: controller failed: {e}") from None
+            if step_trace is not None:
+                step_trace.add(t, q, qd, ref.position[k], ref.quat[k], ref.linear_velocity[k],
+                               ref.angular_velocity[k], obstacles, tau)
             tel = controller.telemetry()
             truth = plant.truth()
             tip_p, tip_q = plant.tip_pose()
