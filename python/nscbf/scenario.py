@@ -27,6 +27,8 @@ WORKSPACE_BOUND_M = 10.0
 #: Box sizes (full extent, m): MuJoCo refuses sizes below its mjMINVAL (1e-15); a visual box smaller than
 #: a micrometre or larger than the workspace is a typo.
 BOX_SIZE_RANGE_M = (1e-6, 2 * WORKSPACE_BOUND_M)
+#: The head's radii (m): below a millimetre is a typo (5e-324 passes "> 0"), above a metre no head.
+HEAD_RADIUS_RANGE_M = (1e-3, 1.0)
 
 
 @dataclass(frozen=True)
@@ -225,10 +227,11 @@ def from_dict(doc: dict[str, Any], path: Path, text: str, key_prefix: str = "") 
                          t_min_inclusive=False, allow_empty=True)
 
     hd = ctx.table(doc["head"], "head", {"radius", "waypoints"}, {"contact_radius"})
-    r_o = ctx.number(hd["radius"], "head.radius", gt=0.0, le=1.0)
+    r_min, r_max = HEAD_RADIUS_RANGE_M
+    r_o = ctx.number(hd["radius"], "head.radius", ge=r_min, le=r_max)
     head = Head(
         radius=r_o,
-        contact_radius=ctx.number(hd.get("contact_radius", r_o), "head.contact_radius", gt=0.0, le=r_o),
+        contact_radius=ctx.number(hd.get("contact_radius", r_o), "head.contact_radius", ge=r_min, le=r_o),
         waypoints=ctx.waypoints(hd["waypoints"], "head.waypoints", with_rpy=False, t_min=0.0,
                                 t_max=duration, t_min_inclusive=True),
     )
