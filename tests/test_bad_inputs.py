@@ -202,6 +202,12 @@ def _a_folder(tmp_path: Path) -> Path:
     return tmp_path / "folder.toml"
 
 
+def _garbage_recording(tmp_path: Path) -> Path:
+    (tmp_path / "recs").mkdir()
+    (tmp_path / "recs" / "x.mcap").write_text("not a recording\n")
+    return tmp_path / "recs"
+
+
 CLI_CASES = [
     # (id, argv with {base} / {tmp} / {file} placeholders, file maker, words)
     ("unknown_variant", ["run", "{base}", "--variant", "fast"], None, ["invalid choice: 'fast'"]),
@@ -214,6 +220,10 @@ CLI_CASES = [
     ("scenario_not_utf8", ["run", "{file}"], _not_utf8, ["latin1.toml", "not UTF-8"]),
     ("check_scenario_missing", ["check", "{tmp}/nope.toml"], None, ["nope.toml", "cannot read"]),
     ("report_folder_missing", ["report", "{tmp}/nowhere"], None, ["nowhere", "no such folder"]),
+    ("report_garbage_recording", ["report", "{file}", "--out", "{tmp}/figs"], _garbage_recording,
+     ["x.mcap", "not an MCAP file"]),
+    ("check_bad_out", ["check", "{base}", "--out", "{file}"], lambda tmp: _not_utf8(tmp),
+     ["--out", "latin1.toml", "not a folder"]),
 ]
 
 
