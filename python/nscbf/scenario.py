@@ -311,7 +311,8 @@ def load_model(scenario: Scenario) -> Any:
     try:
         model = nscbf.RobotModel.from_urdf(str(scenario.robot.urdf), tip=scenario.robot.tip)
     except ValueError as e:  # ModelError is a ValueError
-        key = "robot.tip" if scenario.robot.tip in str(e) and "tip" in str(e).lower() else "robot.urdf"
+        # the model's two tip errors say "unknown tip frame 'X'" and "tip frame 'X' is moved by ..."
+        key = "robot.tip" if f"tip frame '{scenario.robot.tip}'" in str(e) else "robot.urdf"
         raise ctx.error(key, str(e)) from None
     check_against_model(scenario, model)
     return model
