@@ -20,7 +20,9 @@ class ModelError(ValueError):
 
 class RobotModel:
     @staticmethod
-    def from_urdf(path: str, tip: str = "panda_link8") -> RobotModel: ...
+    def from_urdf(path: str, tip: str = "panda_link8") -> RobotModel:
+        """Loads and validates a URDF (docs/model.md); ModelError naming the file and the link, joint or
+        tip otherwise (a tip moved by fewer than 6 joints is refused: its Jacobian is singular everywhere)."""
     @property
     def tip(self) -> str: ...
     @property
@@ -110,7 +112,9 @@ class Controller:
         """The last tick's signals: tau (7,), task_error (6,), z_dq, v_n, k_n, d_n, dk_n, dd_n, q_d (7,),
         q_mid_dist, tank, alpha, qp_status, qp_active, infeasible, h (n_caps,), d (n_caps,), h_min, ..."""
     def settings(self) -> dict[str, Any]:
-        """The effective settings (every default filled in), shaped like the [controller] table."""
+        """The effective settings (every default filled in), shaped like the [controller] table; an
+        infinite threshold (activation_h, activation_distance, solver.time_limit) is None.
+        Controller(model, c.settings()) builds the same controller again."""
     @property
     def variant(self) -> str: ...
 
