@@ -22,6 +22,7 @@ const MAX_MASS: f64 = 1e4; // kg
 const MIN_PRINCIPAL_INERTIA: f64 = 1e-12; // kg m^2, of a link with mass
 const MAX_INERTIA: f64 = 1e4; // kg m^2
 const MAX_LENGTH: f64 = 100.0; // m: origins, capsule radii and lengths
+const MIN_CAPSULE_RADIUS: f64 = 1e-4; // m: MuJoCo refuses sizes below mjMINVAL = 1e-15; 0.1 mm is no link
 const MAX_JOINT_RANGE: f64 = 100.0; // rad: |lower|, |upper|
 const MAX_EFFORT: f64 = 1e5; // Nm
 const MAX_VELOCITY: f64 = 1e3; // rad/s
@@ -567,14 +568,12 @@ fn capsules(
                         .into(),
                 ));
             };
-            if !(radius.is_finite() && radius > 0.0 && length.is_finite() && length >= 0.0)
-                || radius > MAX_LENGTH
-                || length > MAX_LENGTH
-            {
+            if !((MIN_CAPSULE_RADIUS..=MAX_LENGTH).contains(&radius) && (0.0..=MAX_LENGTH).contains(&length)) {
                 return Err(ModelError::BadValue {
                     element: owner,
                     reason: format!(
-                        "capsule radius {radius} must be in (0, {MAX_LENGTH}] and length {length} in [0, {MAX_LENGTH}] m"
+                        "capsule radius {radius:?} must be in [{MIN_CAPSULE_RADIUS:e}, {MAX_LENGTH}] and length \
+                         {length:?} in [0, {MAX_LENGTH}] m"
                     ),
                 });
             }
