@@ -286,6 +286,9 @@ API_ARRAY_CASES = [
     ("nan_point", lambda m, c: m.point_jacobian(Q, "panda_link4", np.array([0.0, np.nan, 0.0])), ValueError,
      "point: element 1 is NaN"),
     ("unknown_frame", lambda m, c: m.frame_pose(Q, "panda_link9"), ValueError, "frame: unknown frame 'panda_link9'"),
+    # found by `make fuzz` (hypothesis): a finite but absurd qd overflowed C(q, qd) into NaN
+    ("qd_overflowing_coriolis", lambda m, c: m.coriolis_matrix(np.zeros(7), np.full(7, 1.28607618e307)), ValueError,
+     "qd: too large, the result overflows f64"),
     ("obstacles_1d", lambda m, c: c.step(0.0, Q, np.zeros(7), np.zeros(3), np.array([1.0, 0, 0, 0]), np.zeros(3),
                                          np.zeros(3), np.zeros(7)), ValueError,
      "obstacles: expected a float64 array of shape (k, 7), got a float64 array of shape (7,)"),

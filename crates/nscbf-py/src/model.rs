@@ -14,6 +14,19 @@ use nscbf_model::{Mat3x7, Mat6x7, RobotData, RobotModel, Vec7};
 use crate::convert::{isometry_to_matrix, to_py_matrix, to_py_vector, vector, vector3};
 use crate::error::{guard, value_error, ModelErrorWrap};
 
+/// `m` if every entry is finite; otherwise a ValueError naming `inputs`: finite inputs of absurd magnitude
+/// (qd = 1e300 rad/s, a point 1e308 m away) overflow f64, and inf/NaN must not reach Python as a result.
+fn finite_result<const R: usize, const C: usize>(
+    m: nalgebra::SMatrix<f64, R, C>,
+    inputs: &str,
+) -> PyResult<nalgebra::SMatrix<f64, R, C>> {
+    if m.iter().all(|x| x.is_finite()) {
+        Ok(m)
+    } else {
+        Err(value_error(format!("{inputs}: too large, the result overflows f64")))
+    }
+}
+
 /// The Panda model loaded from URDF (see the stub python/nscbf/_native.pyi).
 #[pyclass(frozen, name = "RobotModel", module = "nscbf._native")]
 pub(crate) struct PyRobotModel {
@@ -223,7 +236,7 @@ impl PyRobotModel {
         );
         let mut out = Mat3x7::zeros();
         self.with_data(&q, None, |m, d| m.point_jacobian(d, f, &p, &mut out))?;
-        Ok(to_py_matrix(py, &out))
+        Ok(to_py_matrix(py, &finite_result(out, "point")?))
     }
 
     /// (6,) Jdot*qd of the tip.
@@ -236,7 +249,7 @@ impl PyRobotModel {
         let (q, qd) = (vector::<7>("q", &q)?, vector::<7>("qd", &qd)?);
         Ok(to_py_vector(
             py,
-            &self.with_data(&q, Some(&qd), |_, d| d.jdot_qd)?,
+            &finite_result(self.with_data(&q, Some(&qd), |_, d| d.jdot_qd)?, "qd")?,
         ))
     }
 
@@ -253,7 +266,7 @@ impl PyRobotModel {
         let (f, p): (usize, Vector3<f64>) = (self.frame(frame)?, vector3("point", &point)?);
         Ok(to_py_vector(
             py,
-            &self.with_data(&q, Some(&qd), |m, d| m.point_jdot_qd(d, f, &p))?,
+            &finite_result(self.with_data(&q, Some(&qd), |m, d| m.point_jdot_qd(d, f, &p))?, "qd or point")?,
         ))
     }
 
@@ -280,7 +293,7 @@ impl PyRobotModel {
         let (q, qd) = (vector::<7>("q", &q)?, vector::<7>("qd", &qd)?);
         Ok(to_py_matrix(
             py,
-            &self.with_data(&q, Some(&qd), |_, d| d.coriolis)?,
+            &finite_result(self.with_data(&q, Some(&qd), |_, d| d.coriolis)?, "qd")?,
         ))
     }
 
