@@ -27,15 +27,17 @@ def start_run(scenario: Path, out: Path) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def wait_for_episode(out: Path, stem: str, proc: subprocess.Popen, min_bytes: int = 200_000) -> None:
-    """Until the episode is well under way: its .partial file has grown past min_bytes."""
+def wait_for_episode(out: Path, stem: str, proc: subprocess.Popen, ticks: int = 200) -> None:
+    """Until the episode is well under way: its .partial file holds `ticks` ticks of /truth."""
     partial = out / f"{stem}.mcap.partial"
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         assert proc.poll() is None, proc.communicate()
-        if partial.exists() and partial.stat().st_size > min_bytes:
-            return
-        time.sleep(0.02)
+        if partial.exists() and partial.stat().st_size > 0:
+            rec = read_recording(partial)  # a linear scan that stops where the file ends
+            if "/truth" in rec.topics and len(rec["/truth"]) >= ticks:
+                return
+        time.sleep(0.05)
     raise AssertionError("the episode did not start")
 
 

@@ -60,6 +60,17 @@ def short_scenario(folder: Path, duration: float = DURATION) -> Path:
     return path
 
 
+def cut_in_the_middle(path: Path) -> bytes:
+    """The file's bytes up to the middle of its middle chunk: a killed run halfway through the ticks (a cut
+    at half the bytes could fall into the meshes written at the start)."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        chunks = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    middle = chunks[len(chunks) // 2]
+    return path.read_bytes()[: middle.chunk_start_offset + middle.chunk_length // 2]
+
+
 @pytest.fixture(scope="module")
 def episodes(tmp_path_factory) -> dict[str, runner.EpisodeResult]:
     folder = tmp_path_factory.mktemp("readback")
@@ -125,9 +136,8 @@ def test_main_task_deviation_from_the_mcaps_equals_the_metrics_file(episodes) ->
 
 def test_a_cut_file_yields_its_earlier_ticks(episode, tmp_path) -> None:
     full = read_recording(episode.mcap_path)
-    data = episode.mcap_path.read_bytes()
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(data[: len(data) // 2])
+    cut.write_bytes(cut_in_the_middle(episode.mcap_path))
     part = read_recording(cut)
     assert not part.complete and part.problem
     a, b = series_for_metrics(part), series_for_metrics(full)
@@ -178,3 +188,38 @@ def test_a_runner_recording_is_self_contained_and_every_channel_foxglove_readabl
     assert message["qp_active_intervals"] == [{"start": a, "end": b} for a, b in written["qp_active_intervals"]]
     for key in set(written) - {"qp_active_intervals", "main_task_deviation_m", "main_task_deviation_rad"}:
         assert message[key] == written[key], key
+
+
+def test_the_3d_view_gets_the_panda_meshes_table_and_boxes_once(episode) -> None:
+    """/models holds one SceneUpdate at t = 0: every link's visual mesh (the files of models/meshes/panda,
+    embedded byte for byte) frame-locked to its /tf frame, the fingers in panda_hand, the table and the
+    scenario's boxes in their frames."""
+    import tomllib
+
+    from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from mcap.reader import make_reader
+
+    with open(episode.mcap_path, "rb") as f:
+        reader = make_reader(f)
+        (item,) = list(reader.iter_messages(topics=["/models"]))
+        tf_frames = {tr.child_frame_id for _, _, m in reader.iter_messages(topics=["/tf"])
+                     for tr in FrameTransforms.FromString(m.data).transforms} | {"world"}
+    assert item[2].log_time == 0
+    update = SceneUpdate.FromString(item[2].data)
+    entities = {e.id: e for e in update.entities}
+    meshes = REPO / "models" / "meshes" / "panda"
+    for i in range(8):
+        (model,) = entities[f"mesh/panda_link{i}"].models
+        assert entities[f"mesh/panda_link{i}"].frame_id == f"panda_link{i}"
+        assert model.media_type == "model/vnd.collada+xml" and model.data == (meshes / f"link{i}.dae").read_bytes()
+    for finger in ("mesh/panda_leftfinger", "mesh/panda_rightfinger"):
+        assert entities[finger].frame_id == "panda_hand"
+        assert entities[finger].models[0].data == (meshes / "finger.dae").read_bytes()
+    doc = tomllib.loads((REPO / "scenarios" / "join_boxes.toml").read_text())
+    boxes = {f"box/{b['name']}" for b in doc["scene"]["boxes"]}
+    assert boxes | {"table"} <= set(entities)
+    for e in entities.values():
+        assert e.frame_locked and e.frame_id in tf_frames, e.id
+        assert e.lifetime.ToNanoseconds() == 0
+    assert (meshes / "LICENSE").read_text().lstrip().startswith("Apache License")

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
-from test_readback import short_scenario
+from test_readback import cut_in_the_middle, short_scenario
 
 import nscbf
 from nscbf import runner
@@ -184,10 +184,9 @@ def test_cli_writes_and_lists_the_files(recordings, tmp_path, capsys) -> None:
 
 
 def test_a_cut_recording_is_drawn_up_to_its_last_complete_tick(recordings, tmp_path, capsys) -> None:
-    data = recordings["ns_qp"].mcap_path.read_bytes()
     folder = tmp_path / "cut"
     folder.mkdir()
-    (folder / "join_boxes-ns_qp.mcap").write_bytes(data[: len(data) // 2])
+    (folder / "join_boxes-ns_qp.mcap").write_bytes(cut_in_the_middle(recordings["ns_qp"].mcap_path))
     code, out, err = run_cmd([str(folder)], capsys)
     assert code == 0, err
     assert "nscbf: warning:" in err and "join_boxes-ns_qp.mcap" in err

@@ -6,7 +6,7 @@ a Rust panic never reaches Python (it becomes RuntimeError).
 Quaternions are [w, x, y, z].
 """
 
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -166,6 +166,14 @@ class Recorder:
         """A message on a JSON channel declared with register_json_channel."""
     def log(self, t: float, level: str, message: str) -> None:
         """/log entry; level in {debug, info, warning, error, fatal}."""
+    def log_static_scene(
+        self,
+        t: float,
+        models: list[tuple[str, str, Sequence[float], str, bytes]],
+        boxes: list[tuple[str, str, Sequence[float], Sequence[float], Sequence[float]]],
+    ) -> None:
+        """The static scene, once, on /models: models as (id, frame, pose [x, y, z, qw, qx, qy, qz], media type,
+        file bytes), e.g. the link meshes; boxes as (id, frame, centre, size, rgba); each frame-locked."""
     def attach(self, name: str, media_type: str, t: float, data: bytes) -> None:
         """Stores a file in the recording as an MCAP attachment (e.g. the URDF, the scenario)."""
     def flush(self) -> None: ...

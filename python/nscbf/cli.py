@@ -32,8 +32,9 @@ RUN_DESCRIPTION = """\
 Run a scenario closed-loop and record it.
 
 Writes, for one variant:
-  DIR/<name>.mcap           the recording: /tf, /scene, /joint_states, /controller, /safety, /truth, /log,
-                            /metrics; the URDF and the scenario attached (open it in Foxglove)
+  DIR/<name>.mcap           the recording: /tf, /models (the Panda's meshes), /scene, /joint_states,
+                            /controller, /safety, /truth, /log, /metrics; the URDF and the scenario
+                            attached (open it in Foxglove)
   DIR/<name>.metrics.json   metrics on MuJoCo's true state (h_min, d_min_m, ttc_s, qp_active_intervals, ...)
 and for --variant all, DIR/<name>-<variant>.mcap and DIR/<name>-<variant>.metrics.json for each of
 no_qp, ns_qp and no_ns, plus main_task_deviation_m/_rad of each against no_qp.

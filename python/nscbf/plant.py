@@ -46,6 +46,7 @@ TOUCH_CONTYPE, TOUCH_CONAFFINITY = 0, 1  # head and table: collide with the robo
 
 TABLE_SIZE = (1.4, 1.2, 0.04)  # m, full extents; top surface at z = 0 (the robot base stands on it)
 TABLE_CENTRE = (0.35, 0.0, -0.02)
+TABLE_RGBA = (0.55, 0.45, 0.35, 1.0)
 
 _WARNINGS = tuple(
     (w, w.name) for w in mujoco.mjtWarning.__members__.values() if w.name != "mjNWARNING"
@@ -127,7 +128,7 @@ class Plant:
 
         world = spec.worldbody
         world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[s / 2 for s in TABLE_SIZE],
-                       pos=list(TABLE_CENTRE), rgba=[0.55, 0.45, 0.35, 1.0],
+                       pos=list(TABLE_CENTRE), rgba=list(TABLE_RGBA),
                        contype=TOUCH_CONTYPE, conaffinity=TOUCH_CONAFFINITY, density=0.0)
         for box in boxes:
             parent = world if box.attach == "world" else spec.body(box.attach)

@@ -15,7 +15,7 @@ tells which case it was, `Recording.problem` why the scan stopped). A file that 
 RecordingError. Protobuf channels are decoded with `mcap_protobuf` from the descriptors stored in the
 file and flattened into columns (a repeated message field such as /safety's `links` gives one column
 per subfield, "links.h", of shape (N, n_links)); JSON channels are decoded with `json`; `/log` becomes
-LogEntry objects; /tf and /scene are kept as times only.
+LogEntry objects; /tf, /scene and /models are kept as times only.
 
 Field names of the channels live in one table, SERIES, below.
 """
@@ -87,7 +87,7 @@ METRICS_SERIES = ("t", "q", "qd", "tip_position", "tip_quat", "ref_position", "r
 METRICS_RECORD = "metrics"
 
 #: Protobuf topics kept as times only (geometry for the 3D view, costly to flatten, used by no series).
-UNDECODED_PROTOBUF = ("/tf", "/scene")
+UNDECODED_PROTOBUF = ("/tf", "/scene", "/models")
 
 
 class RecordingError(NscbfError, ValueError):

@@ -40,6 +40,7 @@ from tqdm import tqdm
 
 import nscbf
 from nscbf import scenario as scn
+from nscbf import visuals
 from nscbf.errors import EpisodeError, PlantError, ScenarioError
 from nscbf.metrics import barrier, compute_metrics, json_ready, main_task_deviation
 from nscbf.recording import PARTIAL_SUFFIX
@@ -293,6 +294,7 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
     try:  # from the file's creation on, every way out completes it
         if record:
             attach_inputs(recorder, sc)
+            visuals.log_static_scene(recorder, sc, list(model.link_names))
         q0 = np.asarray(sc.robot.q0, dtype=float)
         plant.reset(q0, head.position[0], head.linear_velocity[0])
         controller.reset(q0)
@@ -463,6 +465,9 @@ class _NoRecording:
         pass
 
     def attach(self, name: str, media_type: str, t: float, data: bytes) -> None:
+        pass
+
+    def log_static_scene(self, t: float, models: list[Any], boxes: list[Any]) -> None:
         pass
 
     def close(self) -> None:

@@ -3,11 +3,13 @@
 
 use std::collections::BTreeMap;
 
-use nalgebra::{Isometry3, Translation3};
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use pyo3::prelude::*;
 
 use nscbf_control::Obstacle;
-use nscbf_record::{EpisodeRecorder, LogLevel, Metadata, RecordError, RecordOptions, TruthSample};
+use nscbf_record::{
+    BoxVisual, EpisodeRecorder, LogLevel, Metadata, ModelVisual, RecordError, RecordOptions, TruthSample,
+};
 
 use crate::controller::PyController;
 use crate::convert::{nan_vector_into, obstacles_into, unit_quaternion, vector, vector3};
@@ -156,6 +158,38 @@ impl PyRecorder {
         let level: LogLevel = level.parse().map_err(|e: RecordError| value_error(format!("level: {e}")))?;
         let rec = self.open()?.recorder();
         guard(|| rec.log(t, level, LOG_NAME, message).map_err(record_error))
+    }
+
+    /// The static scene on /models, once: `models` as (id, frame, pose [x, y, z, qw, qx, qy, qz], media
+    /// type, bytes), `boxes` as (id, frame, centre [3], size [3], rgba [4]); each frame-locked.
+    #[allow(clippy::type_complexity)]
+    fn log_static_scene(
+        &mut self,
+        t: f64,
+        models: Vec<(String, String, [f64; 7], String, Vec<u8>)>,
+        boxes: Vec<(String, String, [f64; 3], [f64; 3], [f64; 4])>,
+    ) -> PyResult<()> {
+        let mut visuals = Vec::with_capacity(models.len());
+        for (id, frame, p, media_type, data) in models {
+            let q = Quaternion::new(p[3], p[4], p[5], p[6]);
+            if !(q.norm() > 1e-9) {
+                return Err(value_error(format!("models: {id}: the pose's quaternion must have a nonzero norm")));
+            }
+            let pose = Isometry3::from_parts(Translation3::new(p[0], p[1], p[2]), UnitQuaternion::from_quaternion(q));
+            visuals.push(ModelVisual { id, frame, pose, media_type, data });
+        }
+        let boxes: Vec<BoxVisual<'_>> = boxes
+            .iter()
+            .map(|(id, frame, c, size, rgba)| BoxVisual {
+                id,
+                frame,
+                center: Vector3::from(*c),
+                size: Vector3::from(*size),
+                rgba: *rgba,
+            })
+            .collect();
+        let rec = self.open()?.recorder();
+        guard(|| rec.log_static_scene(t, &visuals, &boxes).map_err(record_error))
     }
 
     /// Stores a file in the recording (an MCAP attachment) at time `t`.

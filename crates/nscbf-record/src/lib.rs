@@ -52,8 +52,10 @@ use serde::Serialize;
 pub use episode::{EpisodeRecorder, CONTROLLER_TOPIC, JOINT_STATES_TOPIC, SAFETY_TOPIC, TRUTH_TOPIC};
 pub use error::RecordError;
 pub use telemetry::TruthSample;
-pub use scene::{barrier_color, CapsuleVisual, Clearance, SceneState, Sphere, WORLD_FRAME};
-use scene::{first_non_finite, quaternion, SceneMessage};
+pub use scene::{
+    barrier_color, BoxVisual, CapsuleVisual, Clearance, ModelVisual, SceneState, Sphere, WORLD_FRAME,
+};
+use scene::{first_non_finite, quaternion, static_scene, SceneMessage};
 use sink::SharedFile;
 
 /// MCAP metadata records: record name -> key/value map (e.g. "scenario" -> {file, name, toml, seed}).
@@ -63,6 +65,8 @@ pub type Metadata = BTreeMap<String, BTreeMap<String, String>>;
 pub const TF_TOPIC: &str = "/tf";
 /// Topic of the 3D scene.
 pub const SCENE_TOPIC: &str = "/scene";
+/// Topic of the static scene (robot meshes, table, boxes), written once.
+pub const MODELS_TOPIC: &str = "/models";
 /// Topic of the log entries.
 pub const LOG_TOPIC: &str = "/log";
 
@@ -358,6 +362,32 @@ impl Recorder {
         self.before_write(ns)?;
         self.scene.log_with_time(&self.scene_msg.update, ns);
         self.check()
+    }
+
+    /// Writes the static scene once, on its own topic `/models` (so that it stays the latest message of
+    /// its topic after any seek): `models` (e.g. the robot's link meshes, embedded) and `boxes`, each
+    /// frame-locked to its frame. Call it at most once per recording.
+    pub fn log_static_scene(
+        &mut self,
+        t: f64,
+        models: &[ModelVisual],
+        boxes: &[BoxVisual<'_>],
+    ) -> Result<(), RecordError> {
+        let ns = self.nanos(MODELS_TOPIC, t)?;
+        for m in models {
+            let p = &m.pose;
+            if !(p.translation.vector.iter().chain(p.rotation.coords.iter()).all(|x| x.is_finite())) {
+                return Err(self.non_finite(MODELS_TOPIC, format!("pose of {}", m.id)));
+            }
+        }
+        for b in boxes {
+            if !(b.center.iter().chain(b.size.iter()).chain(b.rgba.iter()).all(|x| x.is_finite())) {
+                return Err(self.non_finite(MODELS_TOPIC, format!("box {}", b.id)));
+            }
+        }
+        let channel: Channel<SceneUpdate> = self.add_channel(MODELS_TOPIC)?;
+        let update = static_scene(timestamp(ns), models, boxes);
+        self.log_message(&channel, t, &update)
     }
 
     /// Writes one `/log` entry at `t` (s); `name` is the emitting component (e.g. "nscbf.safety").

@@ -4,8 +4,9 @@
 //! entities instead of piling them up).
 
 use foxglove::messages::{
-    line_primitive, ArrowPrimitive, Color, CylinderPrimitive, LinePrimitive, Point3, Pose,
-    Quaternion, SceneEntity, SceneUpdate, SpherePrimitive, Timestamp, Vector3 as FgVector3,
+    line_primitive, ArrowPrimitive, Color, CubePrimitive, CylinderPrimitive, LinePrimitive,
+    ModelPrimitive, Point3, Pose, Quaternion, SceneEntity, SceneUpdate, SpherePrimitive, Timestamp,
+    Vector3 as FgVector3,
 };
 use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 
@@ -56,6 +57,66 @@ pub struct SceneState<'a> {
     pub reference: Option<&'a Isometry3<f64>>,
     /// Obstacle-to-closest-point lines coloured by h; may be empty.
     pub clearances: &'a [Clearance],
+}
+
+/// A 3D model (mesh file) fixed in a frame, drawn with its own materials: e.g. a link's visual mesh.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelVisual {
+    /// Entity id (e.g. `mesh/panda_link3`).
+    pub id: String,
+    /// The frame the model is fixed in (a frame published on `/tf`, or `world`).
+    pub frame: String,
+    /// Pose of the model in that frame (m).
+    pub pose: Isometry3<f64>,
+    /// Media type of `data`, e.g. `model/vnd.collada+xml`, `model/stl`, `model/gltf-binary`.
+    pub media_type: String,
+    /// The mesh file's bytes (embedded: the recording needs nothing else to draw it).
+    pub data: Vec<u8>,
+}
+
+/// A box fixed in a frame (the table, a part on it or in the gripper).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BoxVisual<'a> {
+    /// Entity id.
+    pub id: &'a str,
+    /// The frame the box is fixed in.
+    pub frame: &'a str,
+    /// Centre in that frame (m).
+    pub center: Vector3<f64>,
+    /// Full extents (m).
+    pub size: Vector3<f64>,
+    /// RGBA in [0, 1].
+    pub rgba: [f64; 4],
+}
+
+/// The static scene as one `SceneUpdate`: every entity frame-locked, lifetime 0 (kept until replaced).
+pub(crate) fn static_scene(stamp: Timestamp, models: &[ModelVisual], boxes: &[BoxVisual<'_>]) -> SceneUpdate {
+    let mut entities = Vec::with_capacity(models.len() + boxes.len());
+    for m in models {
+        let mut e = entity(m.id.clone(), &m.frame);
+        e.timestamp = Some(stamp);
+        e.models.push(ModelPrimitive {
+            pose: pose(&m.pose.translation.vector, &m.pose.rotation),
+            scale: Some(FgVector3 { x: 1.0, y: 1.0, z: 1.0 }),
+            color: color([1.0, 1.0, 1.0, 1.0]),
+            override_color: false,
+            url: String::new(),
+            media_type: m.media_type.clone(),
+            data: m.data.clone().into(),
+        });
+        entities.push(e);
+    }
+    for b in boxes {
+        let mut e = entity(b.id.to_string(), b.frame);
+        e.timestamp = Some(stamp);
+        e.cubes.push(CubePrimitive {
+            pose: pose(&b.center, &UnitQuaternion::identity()),
+            size: Some(vector(&b.size)),
+            color: color(b.rgba),
+        });
+        entities.push(e);
+    }
+    SceneUpdate { deletions: Vec::new(), entities }
 }
 
 /// Colour of a barrier value h: red for h < 0 (outside the safe set), yellow at h = 0 fading linearly to
