@@ -174,7 +174,10 @@ def test_disk_full_during_the_episode(tmp_path) -> None:
     """The recording hits a file-size limit (EFBIG, as a full disk gives ENOSPC) in mid-episode: exit 1, one
     clean message, the metrics file marked with the error; no traceback."""
     scenario = tmp_path / "long.toml"
-    scenario.write_text(edited(scenario_text(), [["duration = 0.05", "duration = 1.0"], ["t = 0.05", "t = 1.0"]]))
+    # a URDF copy without the meshes beside it: the 4 MB of meshes would hit the limit before the first tick
+    urdf = tmp_path / "panda.urdf"
+    urdf.write_bytes(URDF.read_bytes())
+    scenario.write_text(edited(scenario_text(urdf), [["duration = 0.05", "duration = 1.0"], ["t = 0.05", "t = 1.0"]]))
     out = tmp_path / "out"
     proc = subprocess.run([sys.executable, "-c", LIMITED, "60000", "run", str(scenario), "--out", str(out),
                            "--quiet"], capture_output=True, text=True, timeout=120)

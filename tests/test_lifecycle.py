@@ -67,7 +67,7 @@ def test_ctrl_c_during_start_up_exits_130_without_a_traceback(tmp_path) -> None:
     """From imports to the first tick (what a user hitting Ctrl-C early meets): one line, exit 130, no
     half-written file."""
     scenario = short_scenario(tmp_path, duration=0.5)
-    for delay in (0.3, 0.6, 0.9):
+    for delay in (0.2, 0.5, 0.9, 1.4):
         out = tmp_path / f"out{delay}"
         proc = start_run(scenario, out)
         time.sleep(delay)

@@ -14,6 +14,7 @@ import sys
 from typing import Any, Callable, NoReturn, Sequence
 
 from nscbf.errors import ScenarioError
+from nscbf.signals import signals_deferred
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -197,7 +198,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     129), after the episode running has completed its files."""
     try:
         _install_signal_handlers()
-        args = build_parser().parse_args(argv)
+        with signals_deferred():  # the subcommands import MuJoCo, which a Ctrl-C would break mid-import
+            parser = build_parser()
+        args = parser.parse_args(argv)
         return int(args.func(args))
     except ScenarioError as e:
         print(f"nscbf: error: {e}", file=sys.stderr)

@@ -26,9 +26,7 @@ from __future__ import annotations
 import json
 import os
 import platform
-import signal
 import tempfile
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +42,7 @@ from nscbf import visuals
 from nscbf.errors import EpisodeError, PlantError, ScenarioError
 from nscbf.metrics import barrier, compute_metrics, json_ready, main_task_deviation
 from nscbf.recording import PARTIAL_SUFFIX
+from nscbf.signals import signals_deferred
 from nscbf.plant import BoxGeom, Plant
 from nscbf.trajectory import Trajectory, quat_from_matrix, quat_from_rpy
 
@@ -362,7 +361,7 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
     if error is not None:
         metrics["error"] = error
     # A signal from here on must not leave half-written files: the remaining steps take milliseconds.
-    with _signals_deferred():
+    with signals_deferred():
         try:
             if error is not None:
                 recorder.log(t_end, "error", f"episode failed: {error}")
@@ -427,35 +426,6 @@ def log_metrics(recorder: Any, t: float, metrics: dict[str, Any]) -> None:
     doc, schema = metrics_message(metrics)
     recorder.register_json_channel(METRICS_TOPIC, "nscbf.Metrics", json.dumps(schema))
     recorder.log_json(METRICS_TOPIC, t, json.dumps(doc, allow_nan=False))
-
-
-class _signals_deferred:
-    """Holds SIGINT (and SIGTERM/SIGHUP where the CLI routes them to KeyboardInterrupt) while the episode's
-    files are completed; a signal that came meanwhile is raised at the end, as a KeyboardInterrupt."""
-
-    SIGNALS = tuple(getattr(signal, n) for n in ("SIGINT", "SIGTERM", "SIGHUP") if hasattr(signal, n))
-
-    def __enter__(self) -> _signals_deferred:
-        self.pending: int | None = None
-        self.saved: dict[int, Any] = {}
-        if threading.current_thread() is threading.main_thread():
-            for s in self.SIGNALS:
-                if signal.getsignal(s) in (signal.SIG_IGN, signal.SIG_DFL, None):
-                    continue  # not turned into an exception: nothing to defer
-                self.saved[s] = signal.signal(s, self._hold)
-        return self
-
-    def _hold(self, signum: int, frame: Any) -> None:
-        self.pending = self.pending or signum
-
-    def __exit__(self, *exc: object) -> None:
-        for s, handler in self.saved.items():
-            signal.signal(s, handler)
-        if self.pending is not None:
-            handler = self.saved.get(self.pending)
-            if callable(handler):
-                handler(self.pending, None)  # raises as the signal would have
-            raise KeyboardInterrupt
 
 
 class _NoRecording:
