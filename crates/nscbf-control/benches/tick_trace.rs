@@ -3,7 +3,8 @@
 //! with nothing else running in the process (no Python, MuJoCo or recorder), and reports percentiles of
 //! the tick's wall-clock time from a histogram (hdrhistogram, 3 significant digits).
 //!
-//!     cargo bench -p nscbf-control --bench tick_trace [-- [--repeats N] [--once] [TRACE ...]]
+//!     cargo bench -p nscbf-control --bench tick_trace [-- [--repeats N] [--once] [--no-sweep]
+//!         [--set KEY=JSON ...] [TRACE ...]]
 //!
 //! Without TRACE it replays every `target/traces/*.trace` (`make bench` writes them). Per trace:
 //! - every tick, and the ticks where Clarabel is called (the QP binds: neither skipped nor z = 0
@@ -14,6 +15,8 @@
 //! For the first trace with a single obstacle point, the sweep over 1..32 points: the point of the trace
 //! plus points on a 0.15 m sphere around it (radius 0.05 m, its velocity), as a person's sphere cover.
 //!
+//! `--set safety.solver.tol_gap=1e-6` overrides a controller setting (dotted path, JSON value) for every
+//! replay, to measure a tuning: the torque check then reports how far the answer moved.
 //! `--once` replays each trace once without output beyond a line: for `valgrind --tool=callgrind`, whose
 //! instruction counts do not depend on the machine's load (docs/performance.md).
 //! Measured numbers go to docs/performance.md, never into assertions: nothing here passes or fails.
@@ -50,6 +53,9 @@ struct Trace {
     q0: Vec7,
     ticks: Vec<Tick>,
 }
+
+/// Settings overrides from `--set` (dotted path, JSON value).
+static OVERRIDES: std::sync::OnceLock<Vec<(String, serde_json::Value)>> = std::sync::OnceLock::new();
 
 fn fail(msg: String) -> ! {
     eprintln!("tick_trace: {msg}");
@@ -119,6 +125,13 @@ fn controller(trace: &Trace, max_obstacles: usize) -> Controller {
     let have = settings.get("max_obstacles").and_then(|v| v.as_u64()).unwrap_or(0) as usize;
     if have < max_obstacles {
         settings["max_obstacles"] = max_obstacles.into();
+    }
+    for (path, value) in OVERRIDES.get().into_iter().flatten() {
+        let mut at = &mut settings;
+        for key in path.split('.') {
+            at = at.as_object_mut().unwrap_or_else(|| fail(format!("--set {path}: not a table above {key}"))).entry(key).or_insert(serde_json::Value::Null);
+        }
+        *at = value.clone();
     }
     let settings = ControllerSettings::from_json(&settings.to_string()).unwrap_or_else(|e| fail(format!("{}: settings: {e}", trace.name)));
     let mut c = Controller::new(trace.model.clone(), settings, trace.dt).unwrap_or_else(|e| fail(format!("{}: {e}", trace.name)));
@@ -241,6 +254,8 @@ fn report(trace: &Trace, repeats: usize) {
     }
     if tau_diff == 0.0 {
         println!("  replay commands the recorded torque bit for bit");
+    } else if OVERRIDES.get().is_some_and(|o| !o.is_empty()) {
+        println!("  with the --set overrides the torque differs from the recorded one by up to {tau_diff:.3e} Nm");
     } else {
         println!("  WARNING: replay torque differs from the recorded one by up to {tau_diff:.3e} Nm (trace not from this build?)");
     }
@@ -295,14 +310,23 @@ fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut repeats = 5usize;
     let mut once = false;
+    let mut no_sweep = false;
+    let mut overrides = Vec::new();
     let mut paths: Vec<PathBuf> = Vec::new();
     let mut it = args.iter();
     while let Some(a) = it.next() {
         match a.as_str() {
             "--repeats" => repeats = it.next().and_then(|v| v.parse().ok()).filter(|&r| r > 0).unwrap_or_else(|| fail("--repeats needs a count > 0".into())),
             "--once" => once = true,
+            "--no-sweep" => no_sweep = true,
+            "--set" => {
+                let kv = it.next().unwrap_or_else(|| fail("--set needs KEY=JSON".into()));
+                let (k, v) = kv.split_once('=').unwrap_or_else(|| fail(format!("--set {kv}: expected KEY=JSON")));
+                let v = serde_json::from_str(v).unwrap_or_else(|e| fail(format!("--set {kv}: {e}")));
+                overrides.push((k.to_owned(), v));
+            }
             "--bench" => {} // what cargo bench passes
-            s if s.starts_with("--") => fail(format!("unknown option {s} (options: --repeats N, --once)")),
+            s if s.starts_with("--") => fail(format!("unknown option {s} (options: --repeats N, --once, --no-sweep, --set KEY=JSON)")),
             s => paths.push(PathBuf::from(s)),
         }
     }
@@ -317,18 +341,30 @@ fn main() {
         }
         paths = found;
     }
+    let _ = OVERRIDES.set(overrides);
     let traces: Vec<Trace> = paths.iter().map(|p| load(p)).collect();
     if once {
         for t in &traces {
             let same = |x: &Tick| x.obstacles.clone();
-            let (times, _, _) = replay(t, &same, 1, false);
-            println!("{}: {} ticks replayed once", t.name, times.len());
+            let (times, infos, tau_diff) = replay(t, &same, 1, true);
+            let calls: Vec<&TickInfo> = infos.iter().filter(|i| i.clarabel()).collect();
+            let iterations: u64 = calls.iter().map(|i| i.iterations).sum();
+            let not_solved = calls.iter().filter(|i| i.status != "Solved").count();
+            println!(
+                "{}: {} ticks replayed once; {} Clarabel calls, {iterations} iterations, {not_solved} not Solved; torque vs recorded {tau_diff:.3e} Nm",
+                t.name,
+                times.len(),
+                calls.len()
+            );
         }
         return;
     }
     println!("tick timer (benches/tick_trace.rs): Controller::step per tick, wall clock");
     for t in &traces {
         report(t, repeats);
+    }
+    if no_sweep {
+        return;
     }
     if let Some(t) = traces.iter().find(|t| t.ticks.first().is_some_and(|x| x.obstacles.len() == 1)) {
         sweep(t, repeats);

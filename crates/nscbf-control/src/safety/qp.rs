@@ -75,7 +75,10 @@ impl QpSolverSettings {
     }
 
     /// Clarabel settings: these tolerances, presolve off and zeros kept (both needed by `update_A`,
-    /// `update_b`), no equilibration (see the module doc), quiet.
+    /// `update_b`), no equilibration (see the module doc), quiet, and no iterative refinement of the KKT
+    /// solves: with unit rows and P = I the system is well conditioned, the polish makes an accepted
+    /// answer exact, and refinement was 35 % of Clarabel's instructions per solve with the same torques
+    /// bit for bit on the join_boxes trace (docs/performance.md).
     pub fn clarabel(&self) -> Result<DefaultSettings<f64>, String> {
         DefaultSettingsBuilder::default()
             .max_iter(self.max_iter)
@@ -89,6 +92,7 @@ impl QpSolverSettings {
             .presolve_enable(false)
             .input_sparse_dropzeros(false)
             .equilibrate_enable(false)
+            .iterative_refinement_enable(false)
             .build()
             .map_err(|e| e.to_string())
     }
