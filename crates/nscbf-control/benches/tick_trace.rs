@@ -3,7 +3,7 @@
 //! with nothing else running in the process (no Python, MuJoCo or recorder), and reports percentiles of
 //! the tick's wall-clock time from a histogram (hdrhistogram, 3 significant digits).
 //!
-//!     cargo bench -p nscbf-control --bench tick_trace [-- [--repeats N] [--once] [--no-sweep]
+//!     cargo bench -p nscbf-control --bench tick_trace [-- [--repeats N] [--once [--points N]] [--no-sweep]
 //!         [--set KEY=JSON ...] [TRACE ...]]
 //!
 //! Without TRACE it replays every `target/traces/*.trace` (`make bench` writes them). Per trace:
@@ -17,8 +17,9 @@
 //!
 //! `--set safety.solver.tol_gap=1e-6` overrides a controller setting (dotted path, JSON value) for every
 //! replay, to measure a tuning: the torque check then reports how far the answer moved.
-//! `--once` replays each trace once without output beyond a line: for `valgrind --tool=callgrind`, whose
-//! instruction counts do not depend on the machine's load (docs/performance.md).
+//! `--once` (with `--points N`: the sweep's cover of N points) replays each trace once, printing one
+//! line: for `valgrind --tool=callgrind`, whose instruction counts do not depend on the machine's load
+//! (benches/callgrind_tick.sh, docs/performance.md).
 //! Measured numbers go to docs/performance.md, never into assertions: nothing here passes or fails.
 
 use std::collections::BTreeMap;
@@ -311,6 +312,7 @@ fn main() {
     let mut repeats = 5usize;
     let mut once = false;
     let mut no_sweep = false;
+    let mut points = 0usize;
     let mut overrides = Vec::new();
     let mut paths: Vec<PathBuf> = Vec::new();
     let mut it = args.iter();
@@ -319,6 +321,7 @@ fn main() {
             "--repeats" => repeats = it.next().and_then(|v| v.parse().ok()).filter(|&r| r > 0).unwrap_or_else(|| fail("--repeats needs a count > 0".into())),
             "--once" => once = true,
             "--no-sweep" => no_sweep = true,
+            "--points" => points = it.next().and_then(|v| v.parse().ok()).filter(|&p| p > 0).unwrap_or_else(|| fail("--points needs a count > 0".into())),
             "--set" => {
                 let kv = it.next().unwrap_or_else(|| fail("--set needs KEY=JSON".into()));
                 let (k, v) = kv.split_once('=').unwrap_or_else(|| fail(format!("--set {kv}: expected KEY=JSON")));
@@ -326,7 +329,7 @@ fn main() {
                 overrides.push((k.to_owned(), v));
             }
             "--bench" => {} // what cargo bench passes
-            s if s.starts_with("--") => fail(format!("unknown option {s} (options: --repeats N, --once, --no-sweep, --set KEY=JSON)")),
+            s if s.starts_with("--") => fail(format!("unknown option {s} (options: --repeats N, --once, --points N, --no-sweep, --set KEY=JSON)")),
             s => paths.push(PathBuf::from(s)),
         }
     }
@@ -345,8 +348,8 @@ fn main() {
     let traces: Vec<Trace> = paths.iter().map(|p| load(p)).collect();
     if once {
         for t in &traces {
-            let same = |x: &Tick| x.obstacles.clone();
-            let (times, infos, tau_diff) = replay(t, &same, 1, true);
+            let obstacles = |x: &Tick| if points > 0 { cover(x, points) } else { x.obstacles.clone() };
+            let (times, infos, tau_diff) = replay(t, &obstacles, points.max(1), true);
             let calls: Vec<&TickInfo> = infos.iter().filter(|i| i.clarabel()).collect();
             let iterations: u64 = calls.iter().map(|i| i.iterations).sum();
             let not_solved = calls.iter().filter(|i| i.status != "Solved").count();

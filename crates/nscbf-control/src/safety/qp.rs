@@ -373,10 +373,24 @@ fn polish(a_nz: &[f64], b: &[f64], m: usize, slack: &[f64], y_ipm: [f64; 2]) -> 
 /// problem: Clarabel's work per iteration grows linearly with the row count, placeholders included.
 /// Rows that hold everywhere in the box (`b >= |a| R`, R the box's circumscribed radius, no slack
 /// needed) are dropped before the solve; they cannot change the optimum or the verdict.
+///
+/// With more rows left than `REDUCED_ROWS` (many obstacle points), the QP is reduced: only the
+/// `REDUCED_ROWS` rows nearest to binding (smallest right-hand side over the row's norm in the scaled
+/// variables, i.e. closest to the unconstrained optimum z = 0) enter; every other row is checked at the
+/// answer, and the violated ones are added and the reduced QP solved again, until none is violated.
+/// The answer is then the full QP's: it is optimal over a superset of the full feasible set and lies in
+/// that set (and an infeasible reduced QP means an infeasible full one). One solve in the usual case.
 pub struct TieredQp {
     tiers: Vec<TwoVarQp>,
     scratch: Vec<QpRow>,
+    beta: f64,
 }
+
+/// Rows the reduced QP starts from: the smallest tier's capacity (one obstacle point's 8 capsule rows
+/// and the tank row are solved as they are).
+pub const REDUCED_ROWS: usize = 9;
+/// Normalised violation (scaled variables) above which a row left out of the reduced QP is added.
+const REDUCED_VIOLATION_TOL: f64 = 1e-9;
 
 impl TieredQp {
     /// Instances for up to `capacity` rows: capacities 9, 33, 129, ... (x4 + 1) and `capacity` itself.
@@ -388,7 +402,7 @@ impl TieredQp {
             c = 4 * (c - 1) + 1;
         }
         tiers.push(TwoVarQp::new(capacity, beta, slack_weight, settings)?);
-        Ok(Self { tiers, scratch: Vec::with_capacity(capacity) })
+        Ok(Self { tiers, scratch: Vec::with_capacity(capacity), beta })
     }
 
     /// Largest row count accepted.
@@ -396,7 +410,8 @@ impl TieredQp {
         self.tiers.last().map_or(0, TwoVarQp::capacity)
     }
 
-    /// Solves with the smallest instance that holds the rows not redundant in the box.
+    /// Solves with the smallest instance that holds the rows not redundant in the box, reduced as in the
+    /// type's doc when there are more than `REDUCED_ROWS` of them.
     pub fn solve(&mut self, rows: &[QpRow], lo: [f64; 2], hi: [f64; 2]) -> QpSolution {
         let radius = lo[0].abs().max(hi[0].abs()).hypot(lo[1].abs().max(hi[1].abs()));
         self.scratch.clear();
@@ -407,8 +422,46 @@ impl TieredQp {
             }
         }
         let n = self.scratch.len();
-        match self.tiers.iter_mut().find(|t| t.capacity() >= n) {
-            Some(t) => t.solve(&self.scratch, lo, hi),
+        if n <= REDUCED_ROWS {
+            return Self::solve_in(&mut self.tiers, &self.scratch, lo, hi);
+        }
+        let beta = self.beta;
+        let norm = |r: &QpRow| r.a[0].hypot(r.a[1] / beta);
+        // Nearest to binding first; rows without a finite key (zero or non-finite) first of all.
+        let key = |r: &QpRow| {
+            let k = r.b / norm(r);
+            if k.is_finite() { k } else { f64::NEG_INFINITY }
+        };
+        self.scratch.sort_unstable_by(|x, y| key(x).total_cmp(&key(y)));
+        let mut used = REDUCED_ROWS;
+        let (mut iterations, mut solve_time_us) = (0, 0.0);
+        loop {
+            let mut sol = Self::solve_in(&mut self.tiers, &self.scratch[..used], lo, hi);
+            iterations += sol.iterations;
+            solve_time_us += sol.solve_time_us;
+            sol.iterations = iterations;
+            sol.solve_time_us = solve_time_us;
+            if !sol.accepted() || used == n {
+                return sol;
+            }
+            let before = used;
+            for j in before..n {
+                let r = self.scratch[j];
+                let violation = (r.a[0] * sol.z[0] + r.a[1] * sol.z[1] - r.slack * sol.s - r.b) / norm(&r);
+                if !(violation <= REDUCED_VIOLATION_TOL) {
+                    self.scratch.swap(used, j);
+                    used += 1;
+                }
+            }
+            if used == before {
+                return sol;
+            }
+        }
+    }
+
+    fn solve_in(tiers: &mut [TwoVarQp], rows: &[QpRow], lo: [f64; 2], hi: [f64; 2]) -> QpSolution {
+        match tiers.iter_mut().find(|t| t.capacity() >= rows.len()) {
+            Some(t) => t.solve(rows, lo, hi),
             None => QpSolution { status: SolverStatus::NumericalError, z: [0.0; 2], s: 0.0, iterations: 0, solve_time_us: 0.0, trivial: false },
         }
     }

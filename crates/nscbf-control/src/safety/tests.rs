@@ -775,3 +775,41 @@ fn qp_with_a_zero_optimum_is_solved_exactly_at_any_capacity() {
         assert!(s.trivial && s.z == [0.0, 0.0] && s.accepted());
     }
 }
+
+#[test]
+fn reduced_qp_gives_the_full_qps_z_on_random_instances_with_many_rows() {
+    // 40 rows (the scale of several people's sphere covers): TieredQp starts from the REDUCED_ROWS rows
+    // nearest to binding and adds violated ones; the full instance sees every row at once. Same verdict,
+    // same z (both polished to the exact vertex, or within Clarabel's tolerance when not).
+    let mut rng = StdRng::seed_from_u64(10);
+    let settings = QpSolverSettings::default();
+    let (mut compared, mut reduced_more_than_once) = (0, 0);
+    for case in 0..600 {
+        let beta = 10f64.powf(rng.random_range(-1.0..1.0));
+        let lo = [-rng.random_range(1.0..100.0), -rng.random_range(0.5..40.0)];
+        let hi = [rng.random_range(1.0..1000.0), rng.random_range(1.0..200.0)];
+        // Rows of nearby obstacle points: directions spread around a common one, most far from binding.
+        let centre: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+        let rows: Vec<QpRow> = (0..40)
+            .map(|_| {
+                let ang = centre + rng.random_range(-1.2..1.2);
+                let mag = 10f64.powf(rng.random_range(-1.0..1.0));
+                QpRow { a: [mag * ang.cos(), mag * ang.sin()], b: mag * rng.random_range(-8.0..6.0), slack: 0.0 }
+            })
+            .collect();
+        let mut full = TwoVarQp::new(40, beta, None, &settings).unwrap_or_else(|e| panic!("{e}"));
+        let mut tiered = TieredQp::new(40, beta, None, &settings).unwrap_or_else(|e| panic!("{e}"));
+        let f = full.solve(&rows, lo, hi);
+        let r = tiered.solve(&rows, lo, hi);
+        assert_eq!(f.accepted(), r.accepted(), "case {case}: full {:?}, reduced {:?}", f.status, r.status);
+        if f.accepted() {
+            compared += 1;
+            let scale = 1.0 + f.z[0].hypot(f.z[1]);
+            let dz = (f.z[0] - r.z[0]).hypot(f.z[1] - r.z[1]);
+            assert!(dz <= 1e-6 * scale, "case {case}: full z {:?}, reduced z {:?}", f.z, r.z);
+            reduced_more_than_once += usize::from(r.iterations > f.iterations + 3);
+        }
+    }
+    assert!(compared > 200, "only {compared} feasible instances");
+    eprintln!("reduced vs full QP: {compared} feasible instances agree; {reduced_more_than_once} needed more reduced solves");
+}
