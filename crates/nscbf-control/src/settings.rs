@@ -173,7 +173,7 @@ impl ControllerSettings {
         ] {
             for (i, &x) in values.iter().enumerate() {
                 if !(x.is_finite() && (0.0..=MAX_GAIN).contains(&x)) {
-                    return Err(SettingsError::new(format!("{name}[{i}]"), format!("{what} must be in [0, {MAX_GAIN:e}], got {x}")));
+                    return Err(SettingsError::new(format!("{name}[{i}]"), format!("{what} must be in [0, {MAX_GAIN:e}], got {x:?}")));
                 }
             }
         }
@@ -181,7 +181,7 @@ impl ControllerSettings {
         for (key, x) in [("nullspace_stiffness", self.nullspace_stiffness), ("nullspace_damping", self.nullspace_damping)] {
             positive(key, x)?;
             if x > MAX_GAIN {
-                return Err(SettingsError::new(key, format!("must be <= {MAX_GAIN:e}, got {x}")));
+                return Err(SettingsError::new(key, format!("must be <= {MAX_GAIN:e}, got {x:?}")));
             }
         }
         let qd = &self.q_desired;
@@ -192,13 +192,13 @@ impl ControllerSettings {
         positive("q_desired.step_limit", qd.step_limit)?;
         let s = self.torque_limit_scale;
         if !(s.is_finite() && s > 0.0 && s <= 1.0) {
-            return Err(SettingsError::new("torque_limit_scale", format!("must be in (0, 1], got {s}")));
+            return Err(SettingsError::new("torque_limit_scale", format!("must be in (0, 1], got {s:?}")));
         }
         positive("torque_rate_limit", self.torque_rate_limit)?;
         if self.torque_rate_limit > MAX_TORQUE_RATE_LIMIT {
             return Err(SettingsError::new(
                 "torque_rate_limit",
-                format!("must be <= {MAX_TORQUE_RATE_LIMIT:e} (which already never limits), got {}", self.torque_rate_limit),
+                format!("must be <= {MAX_TORQUE_RATE_LIMIT:e} (which already never limits), got {:?}", self.torque_rate_limit),
             ));
         }
         // At least one: the scenario's head is always one obstacle point.
@@ -264,7 +264,7 @@ fn positive(key: &str, x: f64) -> Result<(), SettingsError> {
     if x.is_finite() && x > 0.0 {
         Ok(())
     } else {
-        Err(SettingsError::new(key, format!("must be finite and > 0, got {x}")))
+        Err(SettingsError::new(key, format!("must be finite and > 0, got {x:?}")))
     }
 }
 
