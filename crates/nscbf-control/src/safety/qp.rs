@@ -383,6 +383,8 @@ fn polish(a_nz: &[f64], b: &[f64], m: usize, slack: &[f64], y_ipm: [f64; 2]) -> 
 pub struct TieredQp {
     tiers: Vec<TwoVarQp>,
     scratch: Vec<QpRow>,
+    /// Rows with their nearness key, for selecting the reduced QP's first rows.
+    keyed: Vec<(f64, QpRow)>,
     beta: f64,
 }
 
@@ -402,7 +404,7 @@ impl TieredQp {
             c = 4 * (c - 1) + 1;
         }
         tiers.push(TwoVarQp::new(capacity, beta, slack_weight, settings)?);
-        Ok(Self { tiers, scratch: Vec::with_capacity(capacity), beta })
+        Ok(Self { tiers, scratch: Vec::with_capacity(capacity), keyed: Vec::with_capacity(capacity), beta })
     }
 
     /// Largest row count accepted.
@@ -427,12 +429,16 @@ impl TieredQp {
         }
         let beta = self.beta;
         let norm = |r: &QpRow| r.a[0].hypot(r.a[1] / beta);
-        // Nearest to binding first; rows without a finite key (zero or non-finite) first of all.
-        let key = |r: &QpRow| {
-            let k = r.b / norm(r);
-            if k.is_finite() { k } else { f64::NEG_INFINITY }
-        };
-        self.scratch.sort_unstable_by(|x, y| key(x).total_cmp(&key(y)));
+        // Nearest to binding first (rows without a finite key, zero or non-finite, first of all): the
+        // REDUCED_ROWS smallest keys by selection, each key computed once.
+        self.keyed.clear();
+        self.keyed.extend(self.scratch.iter().map(|r| {
+            let k = r.b / (r.a[0] * r.a[0] + (r.a[1] / beta) * (r.a[1] / beta)).sqrt();
+            (if k.is_finite() { k } else { f64::NEG_INFINITY }, *r)
+        }));
+        self.keyed.select_nth_unstable_by(REDUCED_ROWS - 1, |x, y| x.0.total_cmp(&y.0));
+        self.scratch.clear();
+        self.scratch.extend(self.keyed.iter().map(|(_, r)| *r));
         let mut used = REDUCED_ROWS;
         let (mut iterations, mut solve_time_us) = (0, 0.0);
         loop {
