@@ -12,6 +12,7 @@
 //!   of the repeats' values;
 //! - Clarabel's statuses: how many ticks end in each, with their median tick time and iterations;
 //! - a check that the replay commands the recorded torque bit for bit (the trace is the episode's).
+//!
 //! For the first trace with a single obstacle point, the sweep over 1..32 points: the point of the trace
 //! plus points on a 0.15 m sphere around it (radius 0.05 m, its velocity), as a person's sphere cover.
 //!
@@ -201,7 +202,7 @@ fn summary(hists: &[Histogram<u64>]) -> Vec<(f64, f64, f64)> {
     QUANTILES
         .iter()
         .map(|&(_, q)| {
-            let mut v: Vec<f64> = hists.iter().filter(|h| h.len() > 0).map(|h| h.value_at_quantile(q) as f64 / 1e3).collect();
+            let mut v: Vec<f64> = hists.iter().filter(|h| !h.is_empty()).map(|h| h.value_at_quantile(q) as f64 / 1e3).collect();
             v.sort_by(f64::total_cmp);
             if v.is_empty() {
                 return (f64::NAN, f64::NAN, f64::NAN);
@@ -221,7 +222,21 @@ fn header() {
     println!("  {:<28} {:>6}  {}   (us: median over repeats [min-max])", "ticks", "count", names.join("  "));
 }
 
-fn report(trace: &Trace, repeats: usize) {
+/// Issue 10's targets for the tick (us): what `main` compares the first trace and the sweep with.
+struct Targets {
+    lines: Vec<String>,
+}
+
+impl Targets {
+    fn check(&mut self, what: &str, measured: f64, target: f64) {
+        let verdict = if measured <= target { "met" } else { "NOT met" };
+        self.lines.push(format!("  {what:<44} {measured:>8.2} us  (target <= {target} us)  {verdict}"));
+    }
+}
+
+/// Prints the trace's tables; returns the medians over repeats of (all-tick p50, Clarabel-tick p50,
+/// all-tick p99.9).
+fn report(trace: &Trace, repeats: usize) -> (f64, f64, f64) {
     let same = |t: &Tick| t.obstacles.clone();
     let max_obstacles = trace.ticks.first().map_or(1, |t| t.obstacles.len()).max(1);
     let (first, infos, tau_diff) = replay(trace, &same, max_obstacles, true);
@@ -235,8 +250,9 @@ fn report(trace: &Trace, repeats: usize) {
     let other: Vec<_> = runs.iter().map(|r| histogram(r.iter().zip(&clarabel).filter(|(_, &c)| !c).map(|(t, _)| *t))).collect();
     println!("\n{}: {} ticks, {} obstacle point(s), {repeats} repeats", trace.name, trace.ticks.len(), max_obstacles);
     header();
-    print_row("all", trace.ticks.len(), &summary(&all));
-    print_row("Clarabel called (QP binds)", clarabel.iter().filter(|&&c| c).count(), &summary(&qp));
+    let (all_s, qp_s) = (summary(&all), summary(&qp));
+    print_row("all", trace.ticks.len(), &all_s);
+    print_row("Clarabel called (QP binds)", clarabel.iter().filter(|&&c| c).count(), &qp_s);
     print_row("no Clarabel call", clarabel.iter().filter(|&&c| !c).count(), &summary(&other));
     // Per status: count, median tick time (all repeats), median and max iterations.
     let mut by_status: BTreeMap<&str, (Vec<u64>, Vec<u64>)> = BTreeMap::new();
@@ -260,6 +276,7 @@ fn report(trace: &Trace, repeats: usize) {
     } else {
         println!("  WARNING: replay torque differs from the recorded one by up to {tau_diff:.3e} Nm (trace not from this build?)");
     }
+    (all_s[0].0, qp_s[0].0, all_s[3].0)
 }
 
 /// The trace's point plus `n - 1` points on a sphere of 0.15 m around it (Fibonacci lattice), 0.05 m radius.
@@ -278,7 +295,8 @@ fn cover(tick: &Tick, n: usize) -> Vec<Obstacle> {
     out
 }
 
-fn sweep(trace: &Trace, repeats: usize) {
+/// Prints the sweep; returns the all-tick p50 at 32 points and the cost per extra point (us).
+fn sweep(trace: &Trace, repeats: usize) -> (f64, f64) {
     println!("\n{}: obstacle points sweep (the trace's point + a 0.15 m sphere cover), {repeats} repeats", trace.name);
     println!("  {:>6}  {:>6}  {:>16}  {:>16}  {:>10}  {:>8}", "points", "rows", "all p50 us", "Clarabel p50 us", "p99.9 us", "Clarabel");
     let mut p50 = Vec::new();
@@ -303,8 +321,11 @@ fn sweep(trace: &Trace, repeats: usize) {
         p50.push((n, all[0].0));
     }
     if let (Some(&(n0, a)), Some(&(n1, b))) = (p50.first(), p50.last()) {
-        println!("  cost per extra point (all-tick p50): {:.2} us", (b - a) / (n1 - n0) as f64);
+        let per_point = (b - a) / (n1 - n0) as f64;
+        println!("  cost per extra point (all-tick p50): {per_point:.2} us");
+        return (b, per_point);
     }
+    (f64::NAN, f64::NAN)
 }
 
 fn main() {
@@ -363,13 +384,24 @@ fn main() {
         return;
     }
     println!("tick timer (benches/tick_trace.rs): Controller::step per tick, wall clock");
-    for t in &traces {
-        report(t, repeats);
+    let mut targets = Targets { lines: Vec::new() };
+    for (i, t) in traces.iter().enumerate() {
+        let (p50, p50_qp, p999) = report(t, repeats);
+        if i == 0 || t.name == "join_boxes" {
+            targets.lines.clear();
+            targets.check(&format!("{}: p50, all ticks", t.name), p50, 10.0);
+            targets.check(&format!("{}: p50, ticks where the QP binds", t.name), p50_qp, 25.0);
+            targets.check(&format!("{}: p99.9, all ticks (load-sensitive)", t.name), p999, 60.0);
+        }
     }
-    if no_sweep {
-        return;
+    let sweep_trace = traces.iter().find(|t| t.ticks.first().is_some_and(|x| x.obstacles.len() == 1)).filter(|_| !no_sweep);
+    if let Some(t) = sweep_trace {
+        let (p50_32, per_point) = sweep(t, repeats);
+        targets.check(&format!("{}: p50 with 32 obstacle points", t.name), p50_32, 40.0);
+        targets.check(&format!("{}: cost per extra point", t.name), per_point, 1.0);
     }
-    if let Some(t) = traces.iter().find(|t| t.ticks.first().is_some_and(|x| x.obstacles.len() == 1)) {
-        sweep(t, repeats);
+    println!("\nissue 10 targets (wall clock on this machine, medians over repeats; docs/performance.md):");
+    for line in &targets.lines {
+        println!("{line}");
     }
 }
