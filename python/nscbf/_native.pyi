@@ -174,6 +174,9 @@ class Recorder:
     ) -> None:
         """The static scene, once, on /models: models as (id, frame, pose [x, y, z, qw, qx, qy, qz], media type,
         file bytes), e.g. the link meshes; boxes as (id, frame, centre, size, rgba); each frame-locked."""
+    def serve_live(self, host: str, port: int) -> int:
+        """Serves every channel, as it is written, on a Foxglove WebSocket server at host:port (0: any free
+        port) until close(); returns the port. OSError if it cannot listen there."""
     def attach(self, name: str, media_type: str, t: float, data: bytes) -> None:
         """Stores a file in the recording as an MCAP attachment (e.g. the URDF, the scenario)."""
     def flush(self) -> None: ...

@@ -77,13 +77,28 @@ def _add_run(sub: Any) -> None:
     p.add_argument("--variant", choices=["ns_qp", "no_qp", "no_ns", "all"], default="ns_qp",
                    help="controller variant, or all three (default: ns_qp)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary table")
+    live = p.add_argument_group("live view", "serve the episode on a Foxglove WebSocket server while it is "
+                                "recorded (Foxglove: Open connection > Foxglove WebSocket, ws://HOST:PORT)")
+    live.add_argument("--live", action="store_true", help="serve the channels live, paced to real time x --speed")
+    live.add_argument("--host", default="127.0.0.1",
+                      help="address to listen on (default: 127.0.0.1, this machine only; 0.0.0.0 opens it to the "
+                           "network)")
+    live.add_argument("--port", type=int, default=8765, help="port (default: 8765; 0: any free port)")
+    live.add_argument("--speed", type=float, default=1.0, help="simulated seconds per wall second (default: 1.0)")
     p.set_defaults(func=_cmd_run)
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from nscbf.runner import run
+    from nscbf.runner import Live, run
 
-    results = run(args.scenario, variant=args.variant, out_dir=args.out, progress=not args.quiet)
+    live = None
+    if args.live:
+        if not (0 <= args.port <= 65535):
+            raise ScenarioError(f"--port: {args.port} is not a port number (0 to 65535)")
+        if not (args.speed > 0 and args.speed < float("inf")):
+            raise ScenarioError(f"--speed: must be a positive number, got {args.speed}")
+        live = Live(args.host, args.port, args.speed)
+    results = run(args.scenario, variant=args.variant, out_dir=args.out, progress=not args.quiet, live=live)
     if not args.quiet:
         print(summary_table([r.metrics for r in results]))
         for r in results:

@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -49,6 +50,8 @@ from nscbf.trajectory import Trajectory, quat_from_matrix, quat_from_rpy
 #: `--variant all` runs no_qp first so that the others' main-task deviation can be computed against it.
 ALL_ORDER = ("no_qp", "ns_qp", "no_ns")
 VISUAL_RATE_HZ = 100
+#: With --live, the loop waits for the wall clock every this many ticks (10 ms at 1 kHz).
+LIVE_PACE_EVERY = 10
 
 class Sensor:
     """What the controller sees of the joint state. Exact for now; the seam for noise and latency."""
@@ -122,18 +125,28 @@ def check_output(out: Path, stems: list[str]) -> None:
                 raise ScenarioError(f"--out: {target} is {kind}; the episode could not replace it with its output")
 
 
+@dataclass(frozen=True)
+class Live:
+    """Serve each episode on a Foxglove WebSocket server while it is recorded, paced to real time x speed."""
+
+    host: str = "127.0.0.1"
+    port: int = 8765
+    speed: float = 1.0
+
+
 def run(scenario_path: str | Path, variant: str = "ns_qp", out_dir: str | Path = "recordings",
-        progress: bool = True) -> list[EpisodeResult]:
+        progress: bool = True, live: Live | None = None) -> list[EpisodeResult]:
     """Runs one variant or all three; file names as documented in the CLI help."""
     prep = prepare(scenario_path, variant, out_dir)
     prep.out_dir.mkdir(parents=True, exist_ok=True)
     name = prep.scenario.name
     return run_variants(prep.scenario, prep.variants, prep.out_dir, progress=progress,
-                        stem=(lambda v: name) if variant != "all" else (lambda v: f"{name}-{v}"))
+                        stem=(lambda v: name) if variant != "all" else (lambda v: f"{name}-{v}"), live=live)
 
 
 def run_variants(sc: scn.Scenario, variants: Sequence[str], out_dir: str | Path | None, *, progress: bool = True,
-                 stem: Callable[[str], str] | None = None, record: bool = True) -> list[EpisodeResult]:
+                 stem: Callable[[str], str] | None = None, record: bool = True,
+                 live: Live | None = None) -> list[EpisodeResult]:
     """Runs several variants of one scenario, no_qp first when it is among them, and gives each of the
     others its main_task_deviation_m/_rad against no_qp (0 for no_qp itself). Results come back in the
     order run (ALL_ORDER)."""
@@ -142,7 +155,8 @@ def run_variants(sc: scn.Scenario, variants: Sequence[str], out_dir: str | Path 
     results: list[EpisodeResult] = []
     baseline: EpisodeResult | None = None
     for v in ordered:
-        res = run_episode(sc, v, out_dir, progress=progress, stem=stem(v) if stem else None, record=record)
+        res = run_episode(sc, v, out_dir, progress=progress, stem=stem(v) if stem else None, record=record,
+                          live=live)
         if with_baseline and res.error is None:
             if v == "no_qp":
                 baseline = res
@@ -244,7 +258,7 @@ def metadata(sc: scn.Scenario, variant: str, links: list[str], controller: Any, 
 
 def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, progress: bool = True,
                 stem: str | None = None, sensor: Sensor | None = None, record: bool = True,
-                step_trace: Any = None) -> EpisodeResult:
+                step_trace: Any = None, live: Live | None = None) -> EpisodeResult:
     """One closed-loop episode. Writes OUT/<stem>.mcap and OUT/<stem>.metrics.json. A failure during the
     episode is logged in the recording, stored in the result's `error` and in the metrics file
     (`error` key); it does not raise. With record=False it writes nothing (out_dir is unused) and only
@@ -291,6 +305,10 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
     bar = tqdm(total=n, unit="tick", desc=f"{sc.name}/{variant}", disable=not progress or n < 2000,
                mininterval=0.5, leave=False)
     try:  # from the file's creation on, every way out completes it
+        if record and live is not None:
+            port = recorder.serve_live(live.host, live.port)
+            print(f"nscbf: live: ws://{live.host}:{port} (Foxglove: Open connection > Foxglove WebSocket), "
+                  f"{sc.name}/{variant} at {live.speed:g}x real time", file=sys.stderr, flush=True)
         if record:
             attach_inputs(recorder, sc)
             visuals.log_static_scene(recorder, sc, list(model.link_names))
@@ -331,6 +349,10 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
                 recorder.log(t, "warning", "QP infeasible: fallback applied" if infeasible else "QP feasible again")
             prev_active, prev_infeasible = active, infeasible
 
+            if live is not None and k % LIVE_PACE_EVERY == 0:
+                ahead = t / live.speed - (time.perf_counter() - wall0)
+                if ahead > 0:
+                    time.sleep(ahead)  # paced to real time x speed for the live view
             done = k + 1  # tick k is recorded: it counts even if integrating it fails
             plant.step(tau)
             if k % 100 == 99:

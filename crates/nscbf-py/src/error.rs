@@ -84,7 +84,7 @@ pub(crate) fn control_error(e: ControlError) -> PyErr {
 /// ValueError.
 pub(crate) fn record_error(e: RecordError) -> PyErr {
     match e {
-        RecordError::Create { .. } | RecordError::Write { .. } => PyOSError::new_err(e.to_string()),
+        RecordError::Create { .. } | RecordError::Write { .. } | RecordError::Live { .. } => PyOSError::new_err(e.to_string()),
         _ => value_error(e.to_string()),
     }
 }

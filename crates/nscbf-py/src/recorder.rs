@@ -172,7 +172,7 @@ impl PyRecorder {
         let mut visuals = Vec::with_capacity(models.len());
         for (id, frame, p, media_type, data) in models {
             let q = Quaternion::new(p[3], p[4], p[5], p[6]);
-            if !(q.norm() > 1e-9) {
+            if q.norm().is_nan() || q.norm() <= 1e-9 {
                 return Err(value_error(format!("models: {id}: the pose's quaternion must have a nonzero norm")));
             }
             let pose = Isometry3::from_parts(Translation3::new(p[0], p[1], p[2]), UnitQuaternion::from_quaternion(q));
@@ -190,6 +190,13 @@ impl PyRecorder {
             .collect();
         let rec = self.open()?.recorder();
         guard(|| rec.log_static_scene(t, &visuals, &boxes).map_err(record_error))
+    }
+
+    /// Serves the recording's channels live on a Foxglove WebSocket server at host:port (0: any free port)
+    /// while it is written; returns the port.
+    fn serve_live(&mut self, host: &str, port: u16) -> PyResult<u16> {
+        let rec = self.open()?.recorder();
+        guard(|| rec.serve_live(host, port).map_err(record_error))
     }
 
     /// Stores a file in the recording (an MCAP attachment) at time `t`.

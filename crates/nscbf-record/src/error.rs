@@ -88,6 +88,14 @@ pub enum RecordError {
         /// What is wrong.
         message: String,
     },
+    /// The live WebSocket server could not start (address in use, ...) or is not built in.
+    #[error("live view on {address}: {message}")]
+    Live {
+        /// host:port asked for.
+        address: String,
+        /// Why.
+        message: String,
+    },
     /// A geometry value that is not finite (NaN or infinite) in a /tf or /scene message.
     #[error("{path}: {topic}: non-finite {what}")]
     NonFinite {

@@ -185,6 +185,8 @@ pub struct Recorder {
     scene_msg: SceneMessage,
     log_msg: Log,
     json_buf: Vec<u8>,
+    #[cfg(feature = "live")]
+    live: Option<foxglove::WebSocketServerHandle>,
 }
 
 impl std::fmt::Debug for Recorder {
@@ -273,6 +275,8 @@ impl Recorder {
             scene_msg: SceneMessage::new(options.h_green),
             log_msg: Log::default(),
             json_buf: Vec::with_capacity(4096),
+            #[cfg(feature = "live")]
+            live: None,
         };
         for (name, map) in metadata {
             rec.write_metadata(name, map)?;
@@ -475,6 +479,37 @@ impl Recorder {
         self.check()
     }
 
+    /// Serves every channel of this recording, as it is written, on a Foxglove WebSocket server at
+    /// `host:port` (port 0: any free one); returns the port. The file is written as before. Needs the
+    /// `live` feature; once per recording; the server stops when the recording is finished.
+    pub fn serve_live(&mut self, host: &str, port: u16) -> Result<u16, RecordError> {
+        let address = format!("{host}:{port}");
+        #[cfg(feature = "live")]
+        {
+            if self.live.is_some() {
+                let message = "already serving".to_string();
+                return Err(RecordError::Live { address, message });
+            }
+            let server = foxglove::WebSocketServer::new()
+                .name("nscbf")
+                .bind(host, port)
+                .context(&self.context)
+                .start_blocking()
+                .map_err(|e| RecordError::Live {
+                    address: address.clone(),
+                    message: e.to_string(),
+                })?;
+            let port = server.port();
+            self.live = Some(server);
+            Ok(port)
+        }
+        #[cfg(not(feature = "live"))]
+        {
+            let message = "nscbf-record was built without its `live` feature".to_string();
+            Err(RecordError::Live { address, message })
+        }
+    }
+
     /// Declares a channel of messages of type `T` (protobuf with its schema, e.g. a [`proto`] message or
     /// a `foxglove::messages` one) on `topic`; once per topic.
     pub fn add_channel<T: Encode>(&mut self, topic: &str) -> Result<Channel<T>, RecordError> {
@@ -555,6 +590,10 @@ impl Recorder {
     }
 
     fn close(&mut self) -> Result<(), RecordError> {
+        #[cfg(feature = "live")]
+        if let Some(server) = self.live.take() {
+            server.stop().wait_blocking();
+        }
         let Some(writer) = self.writer.take() else {
             return Ok(());
         };
