@@ -73,11 +73,14 @@ def test_ctrl_c_during_start_up_exits_130_without_a_traceback(tmp_path) -> None:
         time.sleep(delay)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
-        if proc.returncode == 0:
-            continue  # the episode was already over: nothing to check at this delay
+        left = sorted(p.name for p in out.iterdir()) if out.exists() else []
+        if proc.returncode in (0, -signal.SIGINT) and left == ["join_boxes.mcap", "join_boxes.metrics.json"]:
+            # the run was already over (-SIGINT: the signal came while the interpreter was shutting down,
+            # after the files were complete): nothing to check at this delay
+            assert "Traceback" not in err, (delay, err)
+            continue
         assert proc.returncode == 130 and "Traceback" not in err, (delay, err)
         assert err.strip().splitlines()[-1] == "nscbf: interrupted (SIGINT)"
-        left = sorted(p.name for p in out.iterdir()) if out.exists() else []
         assert left in ([], ["join_boxes.mcap", "join_boxes.metrics.json"]), (delay, left)
 
 

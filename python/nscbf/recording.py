@@ -26,7 +26,7 @@ import json
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 from mcap.exceptions import EndOfFile
@@ -175,6 +175,37 @@ class Recording:
         return list(json.loads(raw)) if raw else []
 
 
+@dataclass
+class Scan:
+    """One linear pass over a file's records that keeps everything before the first record it cannot
+    read (a killed run's cut tail): `problem` says why it stopped early, None when it reached the end."""
+
+    path: Path
+    problem: str | None = None
+    seen: int = 0
+
+    def records(self, f: Any) -> Iterator[Any]:
+        """Every readable record in order; RecordingError if not even the first one is (not MCAP)."""
+        records = StreamReader(f).records
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                return
+            except EndOfFile:
+                if self.seen == 0:
+                    raise RecordingError(f"{self.path}: not an MCAP file (empty or shorter than its magic)") from None
+                self.problem = f"the file ends inside a record after {self.seen} records (a killed run)"
+                return
+            except Exception as e:  # anything the reader raises on a cut or corrupt tail
+                if self.seen == 0:
+                    raise RecordingError(f"{self.path}: not an MCAP file ({type(e).__name__}: {e})") from None
+                self.problem = f"unreadable after {self.seen} records: {type(e).__name__}: {e}"
+                return
+            self.seen += 1
+            yield record
+
+
 def read_recording(path: str | Path) -> Recording:
     """Reads every record of an MCAP file (see the module doc); RecordingError if it is not one."""
     path = Path(path)
@@ -186,25 +217,10 @@ def read_recording(path: str | Path) -> Recording:
     channels: dict[int, Channel] = {}
     messages: dict[int, list[Message]] = defaultdict(list)
     metadata: dict[str, dict[str, str]] = {}
-    complete, problem, seen = False, None, 0
+    complete = False
+    scan = Scan(path)
     with f:
-        records = StreamReader(f).records
-        while True:
-            try:
-                record = next(records)
-            except StopIteration:
-                break
-            except EndOfFile:
-                if seen == 0:
-                    raise RecordingError(f"{path}: not an MCAP file (empty or shorter than its magic)") from None
-                problem = f"the file ends inside a record after {seen} records (a killed run)"
-                break
-            except Exception as e:  # anything the reader raises on a cut or corrupt tail
-                if seen == 0:
-                    raise RecordingError(f"{path}: not an MCAP file ({type(e).__name__}: {e})") from None
-                problem = f"unreadable after {seen} records: {type(e).__name__}: {e}"
-                break
-            seen += 1
+        for record in scan.records(f):
             if isinstance(record, Message):
                 messages[record.channel_id].append(record)
             elif isinstance(record, Channel):
@@ -247,7 +263,7 @@ def read_recording(path: str | Path) -> Recording:
                                    else topic.log_time_ns / 1e9)
         topics[ch.topic] = topic
     log.sort(key=lambda e: e.t)
-    return Recording(path, metadata, topics, log, complete, problem)
+    return Recording(path, metadata, topics, log, complete, scan.problem)
 
 
 def _metadata_dt(metadata: dict[str, dict[str, str]]) -> float | None:

@@ -15,13 +15,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mcap.exceptions import EndOfFile
 from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from nscbf.errors import NscbfError
-from nscbf.recording import PARTIAL_SUFFIX
+from nscbf.recording import PARTIAL_SUFFIX, RecordingError, Scan
 
 EXIT_OK, EXIT_BAD_INPUT = 0, 2
 #: Chunk size of the rebuilt file (uncompressed bytes), as the recorder writes it.
@@ -89,22 +87,9 @@ def _copy(src: Path, f: Any, g: Any, dst: Path) -> Recovered:
     counts = {"messages": 0, "metadata": 0, "attachments": 0}
     topics: set[str] = set()
     last: int | None = None
-    complete, problem, seen = False, None, 0
-    records = StreamReader(f).records
-    while True:
-        try:
-            record = next(records)
-        except StopIteration:
-            break
-        except EndOfFile:
-            problem = f"the input ends inside a record after {seen} records"
-            break
-        except Exception as e:  # a cut or corrupt tail: keep what came before
-            if seen == 0:
-                raise RecoverError(f"{src}: not an MCAP file ({type(e).__name__}: {e})") from None
-            problem = f"unreadable after {seen} records: {type(e).__name__}: {e}"
-            break
-        seen += 1
+    complete = False
+    scan = Scan(src)
+    for record in scan.records(f):
         if not started:
             writer.start(profile="nscbf", library="nscbf recover")
             started = True
@@ -131,7 +116,7 @@ def _copy(src: Path, f: Any, g: Any, dst: Path) -> Recovered:
         raise RecoverError(f"{src}: not an MCAP file (empty or shorter than its magic)")
     writer.finish()
     return Recovered(dst, counts["messages"], len(topics), counts["metadata"], counts["attachments"], last,
-                     complete, problem)
+                     complete, scan.problem)
 
 
 def add_recover_parser(sub: Any) -> None:
@@ -146,7 +131,7 @@ def add_recover_parser(sub: Any) -> None:
 def _cmd_recover(args: argparse.Namespace) -> int:
     try:
         r = recover(args.input, args.out)
-    except RecoverError as e:
+    except (RecoverError, RecordingError) as e:
         print(f"nscbf: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     end = "-" if r.last_log_time_ns is None else f"{r.last_log_time_ns / 1e9:.3f} s"
