@@ -391,14 +391,21 @@ pub struct TieredQp {
 /// Rows the reduced QP starts from: the smallest tier's capacity (one obstacle point's 8 capsule rows
 /// and the tank row are solved as they are).
 pub const REDUCED_ROWS: usize = 9;
+/// Instances below REDUCED_ROWS: a binding tick often keeps fewer rows once the redundant ones are
+/// dropped, and every placeholder row costs Clarabel work in every iteration (12 % fewer instructions
+/// per solve on the join_boxes trace, docs/performance.md).
+const SMALL_TIERS: [usize; 2] = [3, 5];
 /// Normalised violation (scaled variables) above which a row left out of the reduced QP is added.
 const REDUCED_VIOLATION_TOL: f64 = 1e-9;
 
 impl TieredQp {
-    /// Instances for up to `capacity` rows: capacities 9, 33, 129, ... (x4 + 1) and `capacity` itself.
+    /// Instances for up to `capacity` rows: capacities 3, 5, 9, 33, 129, ... (x4 + 1) and `capacity` itself.
     pub fn new(capacity: usize, beta: f64, slack_weight: Option<f64>, settings: &QpSolverSettings) -> Result<Self, String> {
         let mut tiers = Vec::new();
-        let mut c = 9;
+        for c in SMALL_TIERS.into_iter().take_while(|&c| c < capacity) {
+            tiers.push(TwoVarQp::new(c, beta, slack_weight, settings)?);
+        }
+        let mut c = REDUCED_ROWS;
         while c < capacity {
             tiers.push(TwoVarQp::new(c, beta, slack_weight, settings)?);
             c = 4 * (c - 1) + 1;
