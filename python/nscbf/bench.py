@@ -39,6 +39,10 @@ def bare_plant_ticks_per_s(sc: scn.Scenario) -> float:
     return n / (time.perf_counter() - t0)
 
 
+#: issue 10: an episode, recording and ground truth included, at half the bare plant's speed or better
+LOOP_TARGET = 0.5
+
+
 def _spread(values: list[float]) -> str:
     v = sorted(values)
     return f"{statistics.median(v):.3f} [{v[0]:.3f}-{v[-1]:.3f}]"
@@ -73,6 +77,9 @@ def main(argv: list[str] | None = None) -> int:
     for n in names:
         r = sorted(rates[n])
         print(f"{n:<52} {statistics.median(r):>8.0f} [{r[0]:.0f}-{r[-1]:.0f}] {_spread(ratios[n]):>28}")
+    worst = min(statistics.median(ratios[n]) for n in names[1:])
+    print(f"issue 10 target: every episode >= {LOOP_TARGET}x the bare plant (docs/performance.md): "
+          f"slowest {worst:.3f}x, {'met' if worst >= LOOP_TARGET else 'NOT met'}")
     return 0
 
 
