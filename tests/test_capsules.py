@@ -43,11 +43,11 @@ def test_capsules_match_mujoco_geom_distance(model, plant):
         # Head anywhere in the workspace, sometimes inside a capsule (penetration is part of the domain).
         head = rng.uniform([-0.8, -0.8, -0.1], [0.8, 0.8, 1.2])
         d.qpos[plant.qpos_adr] = q
-        d.mocap_pos[plant.head_mocap] = head
+        d.mocap_pos[plant.part_mocaps[0]] = head
         mujoco.mj_forward(m, d)
         out = _native.capsule_distances(model, q, head[None, :])
         for i, g in enumerate(geoms):
-            dist = mujoco.mj_geomDistance(m, d, plant.head_geom, g, 10.0, fromto)
+            dist = mujoco.mj_geomDistance(m, d, plant.part_geoms[0], g, 10.0, fromto)
             di = out["d"][i, 0]
             rho = out["rho"][i, 0]
             n = out["n"][i, 0]

@@ -133,10 +133,10 @@ def test_head_follows_the_script(plant: Plant) -> None:
     ref = traj.sample(np.arange(300) * 0.001)
     for k in range(300):
         plant.begin_tick(ref.position[k], ref.linear_velocity[k])
-        np.testing.assert_array_equal(plant.data.geom_xpos[plant.head_geom], ref.position[k])
-        np.testing.assert_array_equal(plant.head_velocity, ref.linear_velocity[k])
+        np.testing.assert_array_equal(plant.data.geom_xpos[plant.part_geoms[0]], ref.position[k])
+        np.testing.assert_array_equal(plant.part_velocities()[0], ref.linear_velocity[k])
         plant.step(plant.data.qfrc_bias[plant.dof_adr])
-    assert np.linalg.norm(plant.head_position() - [0.4, 0.2, 0.7]) < 1e-6
+    assert np.linalg.norm(plant.part_positions()[0] - [0.4, 0.2, 0.7]) < 1e-6
 
 
 def rot_rpy(rpy) -> np.ndarray:
@@ -182,21 +182,21 @@ def test_truth_against_hand_computation(urdf_capsules, link: str) -> None:
     plant.begin_tick(head, np.zeros(3))
     tr = plant.truth()
     i = plant.link_names.index(link)
-    np.testing.assert_allclose(tr["point"][i], rho, atol=1e-12)
-    assert tr["centre"][i] == pytest.approx(0.3, abs=1e-12)
-    assert tr["surface"][i] == pytest.approx(0.3 - radius - r_o, abs=1e-9)
+    np.testing.assert_allclose(tr["point"][0, i], rho, atol=1e-12)
+    assert tr["centre"][0, i] == pytest.approx(0.3, abs=1e-12)
+    assert tr["surface"][0, i] == pytest.approx(0.3 - radius - r_o, abs=1e-9)
     n = (rho - head) / 0.3
     v_rho = np.cross([0.0, 0.0, w], rho)
     if link == "panda_link2":
         assert abs(n @ v_rho) > 0.01  # off joint 1's axis: the closing speed is not trivially 0
-    assert tr["closing"][i] == pytest.approx(n @ v_rho, abs=1e-12)
+    assert tr["closing"][0, i] == pytest.approx(n @ v_rho, abs=1e-12)
     # the head's own velocity enters with the opposite sign
     v_head = np.array([0.2, -0.1, 0.05])
     plant.begin_tick(head, v_head)
-    assert plant.truth()["closing"][i] == pytest.approx(n @ (v_rho - v_head), abs=1e-12)
+    assert plant.truth()["closing"][0, i] == pytest.approx(n @ (v_rho - v_head), abs=1e-12)
     # surface = centre - r_link - r_o for every link (sphere against capsule, no penetration here)
-    np.testing.assert_allclose(tr["surface"], tr["centre"] - plant.link_radius - r_o, atol=1e-9)
-    assert tr["contacts"] == 0
+    np.testing.assert_allclose(tr["surface"][0], tr["centre"][0] - plant.link_radius - r_o, atol=1e-9)
+    assert tr["contacts"].sum() == 0
 
 
 def test_contact_and_penetration_are_seen(urdf_capsules) -> None:
@@ -208,8 +208,8 @@ def test_contact_and_penetration_are_seen(urdf_capsules) -> None:
     plant.begin_tick(head, np.zeros(3))
     tr = plant.truth()
     i = plant.link_names.index("panda_link1")
-    assert tr["surface"][i] == pytest.approx(-0.02, abs=1e-9)
-    assert tr["contacts"] >= 1
+    assert tr["surface"][0, i] == pytest.approx(-0.02, abs=1e-9)
+    assert tr["contacts"][0, i] >= 1
 
 
 def test_plant_rejects_missing_frames(tmp_path) -> None:

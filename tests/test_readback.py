@@ -21,7 +21,11 @@ REPO = Path(__file__).resolve().parent.parent
 DURATION = 1.5
 #: Metrics-file keys that the recording cannot reproduce (identity, wall clock) or that need two runs.
 NOT_FROM_ONE_RECORDING = {"scenario", "variant", "seed", "scenario_file", "wall_s", "steps_per_wall_s", "links",
-                          "main_task_deviation_m", "main_task_deviation_rad", "error"}
+                          "main_task_deviation_m", "main_task_deviation_rad", "error",
+                          # per (part, link) contacts and speeds, and the estimate at every tick: the
+                          # recording keeps one part per link (/truth) and the estimate at 100 Hz (/people)
+                          "parts", "contact_list", "contact_speed_max_m_s", "contact_speed_ratio_max",
+                          "contacts_forbidden", "estimate_error_max_m", "estimate_age_max_s"}
 
 
 def _toml_value(v: Any) -> str:
@@ -88,9 +92,12 @@ def test_series_read_back_equal_the_runners(episode) -> None:
     rec = read_recording(episode.mcap_path)
     assert rec.complete and rec.problem is None
     series = series_for_metrics(rec)
-    assert set(series) == set(METRICS_SERIES)
+    assert set(series) == set(METRICS_SERIES) | {"safety_distance_t"}
     for name in METRICS_SERIES:
         a, b = series[name], episode.series[name]
+        if b.ndim == 3:  # per (part, link): the recording has one value per link, here of the one part
+            assert b.shape[1] == 1, name
+            b = b[:, 0]
         assert a.shape == b.shape, name
         # JSON numbers are written shortest-round-trip (ryu / repr), so the values are bit-identical.
         assert np.array_equal(a, b), (name, np.max(np.abs(a.astype(float) - b.astype(float))))
@@ -113,7 +120,9 @@ def test_metrics_recomputed_from_the_mcap_equal_the_metrics_file(episodes, varia
         w = written[key]
         if key == "qp_active_intervals":
             assert value == w, key  # same tick times, exactly
-        elif isinstance(value, bool) or isinstance(w, bool):
+        elif isinstance(value, dict):  # per part: the one part's name and values
+            assert value.keys() == w.keys() and all(abs(value[k] - w[k]) <= 1e-9 for k in value), key
+        elif isinstance(value, (str, bool)) or isinstance(w, bool):
             assert value == w, key
         elif isinstance(value, int):
             assert value == w, key

@@ -158,8 +158,11 @@ class Recorder:
         tip_quat: F64,
         ref_position: F64,
         ref_quat: F64,
+        part: list[str] | None = None,
+        safety_distance: F64 | None = None,
     ) -> None:
-        """Writes /truth: per-link arrays (links order; NaN allowed), tip and reference poses ([w, x, y, z])."""
+        """Writes /truth: per-link arrays (links order; NaN allowed), tip and reference poses ([w, x, y, z]);
+        optionally the body part ("person/part") of each link's values and their safety distance D_s."""
     def register_json_channel(self, topic: str, schema_name: str, json_schema: str) -> None:
         """Declares an extra JSON channel (e.g. /metrics) with its JSON schema; once per topic."""
     def log_json(self, topic: str, t: float, json: str) -> None:

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from nscbf import scenario as scn
+from nscbf.people import part_motion
 from nscbf.runner import make_plant, run_episode
 
 
@@ -28,13 +29,13 @@ def bare_plant_ticks_per_s(sc: scn.Scenario) -> float:
     """The baseline: the episode's plant stepped for the same number of ticks under gravity compensation."""
     model = scn.load_model(sc)
     plant = make_plant(sc, model)
-    head = np.asarray(sc.head.waypoints[0].position, dtype=float)
-    plant.reset(np.asarray(sc.robot.q0, dtype=float), head, np.zeros(3))
-    zero = np.zeros(3)
+    still = part_motion(sc, np.zeros(1))  # the people stand where they start
+    a, b = still.a[0], still.b[0]
+    plant.reset(np.asarray(sc.robot.q0, dtype=float), a, None, b)
     n = sc.steps
     t0 = time.perf_counter()
     for _ in range(n):
-        plant.begin_tick(head, zero)
+        plant.begin_tick(a, None, b)
         plant.step(np.asarray(model.gravity(plant.q)))
     return n / (time.perf_counter() - t0)
 

@@ -1,15 +1,19 @@
 """Episode metrics from per-tick series, as a pure function of arrays that the recording also carries
 (the /truth, /joint_states and /controller channels), so that they can be recomputed from an MCAP.
 
-Series (row i belongs to the tick at time t[i]; L links in the order of the model's capsules):
+Series (row i belongs to the tick at time t[i]; L links in the order of the model's capsules, P body
+parts in Scenario.parts order; per-pair series may also be (N, L), one part):
     t (N,)                 simulation time of the tick (s)
     q (N, 7)               true joint positions (rad), qd (N, 7) velocities (rad/s)
     tip_position (N, 3)    true tip position (MuJoCo), tip_quat (N, 4) [w, x, y, z]
     ref_position (N, 3)    task reference, ref_quat (N, 4)
-    surface (N, L)         signed distance between MuJoCo's head sphere and the capsule (mj_geomDistance), m
-    centre (N, L)          head centre to the closest point of the link segment, |Delta rho_i|, m
-    closing (N, L)         d/dt of centre (relative velocity along the normal), m/s
-    contacts (N,)          head-robot contacts in MuJoCo at the tick
+    surface (N, P, L)      signed surface distance between the body part and the link capsule, m
+    centre (N, P, L)       between the closest points of the part's segment (its centre for a sphere) and
+                           the link's segment, |Delta rho_i|, m
+    closing (N, P, L)      d/dt of centre (relative velocity along the normal), m/s
+    contacts (N,)          part-robot contacts in MuJoCo at the tick
+    safety_distance_t (N, L)  optional: D_s,i per tick (a recording's /truth: the reported part's), which
+                           replaces the safety_distance argument
     ctrl_h_min (N,)        the controller's own h_min
     qp_active (N,), qp_infeasible (N,), torque_saturated (N,), rate_limited (N,)  booleans
     tank (N,)              energy tank T (J)
@@ -17,11 +21,13 @@ Series (row i belongs to the tick at time t[i]; L links in the order of the mode
 
 Definitions (docs/scenarios.md repeats them):
 - h_i = sgn(D_i - D_s,i) sqrt(2 a_br |D_i - D_s,i|) + dD_i/dt, D_s,i = r_link,i + r_o: the paper's (31)
-  with the relative velocity, evaluated on MuJoCo's true state; the signed root continues it below D_s.
-  r_o is the head's protective radius (head.radius); the physical sphere that MuJoCo collides may be
-  smaller (head.contact_radius), so D < D_s (inside the protective distance) need not mean contact.
-- d_min_m: min over time and links of D_i (the paper's D_min, head centre to the link's segment);
-  d_surface_min_m the same for the surface distance (negative: penetration).
+  with the relative velocity, evaluated on MuJoCo's true state for every (part, link) pair; the signed
+  root continues it below D_s. r_o is the part's protective radius; the physical sphere or capsule that
+  MuJoCo collides may be smaller (contact_radius), so D < D_s need not mean contact.
+- h_min over time, parts and links; h_min_link (index) and h_min_part (name) say where; h_min_by_part
+  and d_min_m_by_part give each part's own minimum.
+- d_min_m: min over time, parts and links of D_i (the paper's D_min); d_surface_min_m the same for the
+  surface distance (negative: penetration).
 - ttc_s: at the highest-risk instant (argmin of h_min), for the link with the smallest h: the time
   until the physical surfaces touch at the current closing speed (surface distance / closing speed),
   null when that link is not closing or already touching.
@@ -75,10 +81,12 @@ def compute_metrics(
     dt: float,
     tank_delta: float,
     qd_max: F64,
+    parts: list[str] | None = None,
+    links: list[str] | None = None,
 ) -> dict[str, Any]:
     """Metrics of one episode (without identity keys such as scenario/variant/wall_s, which the
-    runner adds). safety_distance: (L,) D_s,i = r_link,i + r_o; q_mid: (7,); tank_delta: the tank's floor;
-    qd_max: (7,) the Panda's joint speed limits."""
+    runner adds). safety_distance: (P, L) or (L,) D_s,i = r_link,i + r_o; q_mid: (7,); tank_delta: the
+    tank's floor; qd_max: (7,) the Panda's joint speed limits; parts: the part names (default "0", "1", ...)."""
     t = np.asarray(series["t"], dtype=float)
     n = t.size
     if n == 0:
@@ -91,18 +99,24 @@ def compute_metrics(
     qd_ratio = np.abs(series["qd"]) / np.asarray(qd_max)[None, :]
     tip_speed = np.linalg.norm(np.diff(series["tip_position"], axis=0), axis=1) / dt if n > 1 else np.zeros(1)
 
-    centre, surface, closing = series["centre"], series["surface"], series["closing"]
-    h = barrier(centre, np.asarray(safety_distance)[None, :], closing, a_br)
-    h_min_t_series = h.min(axis=1)
+    centre, surface, closing = (_per_pair(series[k]) for k in ("centre", "surface", "closing"))
+    n_parts, n_links = centre.shape[1:]
+    parts = parts if parts is not None else [str(j) for j in range(n_parts)]
+    if "safety_distance_t" in series:  # per tick, as a recording's /truth carries it (one value per link)
+        sd = np.asarray(series["safety_distance_t"], dtype=float).reshape(n, n_parts, n_links)
+    else:
+        sd = np.broadcast_to(np.asarray(safety_distance, dtype=float).reshape(-1, n_links), (n_parts, n_links))[None]
+    h = barrier(centre, sd, closing, a_br)
+    h_min_t_series = h.min(axis=(1, 2))
     i_h = int(np.argmin(h_min_t_series))
-    link_h = int(np.argmin(h[i_h]))
-    closing_speed = -float(closing[i_h, link_h])
-    gap = float(surface[i_h, link_h])
+    part_h, link_h = (int(x) for x in np.unravel_index(np.argmin(h[i_h]), h[i_h].shape))
+    closing_speed = -float(closing[i_h, part_h, link_h])
+    gap = float(surface[i_h, part_h, link_h])
     ttc = gap / closing_speed if closing_speed > 0 and gap > 0 else None
 
-    d_series = centre.min(axis=1)
+    d_series = centre.min(axis=(1, 2))
     i_d = int(np.argmin(d_series))
-    s_series = surface.min(axis=1)
+    s_series = surface.min(axis=(1, 2))
     i_s = int(np.argmin(s_series))
 
     contact_ticks = np.asarray(series["contacts"]) > 0
@@ -124,7 +138,10 @@ def compute_metrics(
         "h_min": float(h_min_t_series[i_h]),
         "h_min_t": float(t[i_h]),
         "h_min_link": link_h,
-        "d_at_h_min_m": float(centre[i_h, link_h]),
+        "h_min_part": parts[part_h],
+        "h_min_by_part": {name: float(h[:, j].min()) for j, name in enumerate(parts)},
+        "d_at_h_min_m": float(centre[i_h, part_h, link_h]),
+        "d_min_m_by_part": {name: float(centre[:, j].min()) for j, name in enumerate(parts)},
         "d_min_m": float(d_series[i_d]),
         "d_min_t": float(t[i_d]),
         "d_surface_min_m": float(s_series[i_s]),
@@ -146,6 +163,12 @@ def compute_metrics(
         "controller_h_min_t": float(t[int(np.argmin(series["ctrl_h_min"]))]),
     }
     return out
+
+
+def _per_pair(x: F64) -> F64:
+    """(N, P, L) from (N, P, L) or the one-part (N, L)."""
+    x = np.asarray(x, dtype=float)
+    return x[:, None, :] if x.ndim == 2 else x
 
 
 def _final_ratio(series: dict[str, F64], nominal: str, change: str) -> float | None:

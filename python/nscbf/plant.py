@@ -1,22 +1,23 @@
 """The MuJoCo plant: the Panda compiled from the project's URDF, torque motors, a table, the assembly's
-boxes and the operator's head as a mocap sphere; plus ground truth for the metrics, read only from
-MuJoCo's state.
+boxes and the people's body parts as mocap spheres and capsules; plus ground truth for the metrics,
+read only from MuJoCo's state.
 
 Built with MjSpec from the same URDF the controller loads:
 - `compiler.fusestatic = False` so that the fixed frames (panda_link8, panda_hand, panda_hand_tcp) stay
   bodies; their presence is checked.
 - one motor per joint (gear 1), ctrlrange = +-effort of the URDF joint, ctrllimited.
-- joint damping, armature and friction loss are 0: the controller's rigid-body model has none, so the
-  plant is the controller's model exactly (model error can be added later as a scenario option).
+- joint damping, armature and friction loss are 0 and the masses are the URDF's: the plant is the
+  controller's model exactly, unless the scenario's [plant] table (`Mismatch`) gives it a payload at
+  the flange, scaled link masses, joint friction or armature, which the controller never learns of.
 - joint ranges from the URDF limits, limited: MuJoCo's limit constraint acts like the hardware's stops.
-- the added geoms (table, boxes, head, reference marker) carry no mass: a box attached to the hand
+- the added geoms (table, boxes, body parts, reference marker) carry no mass: a box attached to the hand
   is a picture of the held part, not a payload the controller does not know about.
 - collision filtering: robot geoms contype=1 conaffinity=0 (no self-collision: neighbouring capsules
-  overlap on purpose), the head and the table conaffinity=1 contype=0 (they touch the robot, not each
-  other), the assembly boxes and the reference marker are visual only (0/0).
+  overlap on purpose), the body parts and the table conaffinity=1 contype=0 (they touch the robot, not
+  each other), the assembly boxes and the reference marker are visual only (0/0).
 
 Tick protocol (MuJoCo's split step, Euler integrator):
-    plant.begin_tick(head_pos, head_vel)  # mocap set, mj_step1: kinematics + collisions at the state
+    plant.begin_tick(a, va, b, vb)        # parts' mocaps set, mj_step1: kinematics + collisions at the state
     q, qd = plant.q, plant.qd             # ... that the controller sees and truth() measures
     plant.truth(...)                      # distances/contacts at t
     plant.step(tau)                       # ctrl checked and written, mj_step2 integrates to t + dt
@@ -35,6 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nscbf.errors import PlantError
+from nscbf.people import closest_segment_points
 
 F64 = NDArray[np.float64]
 
@@ -42,7 +44,7 @@ F64 = NDArray[np.float64]
 REQUIRED_FRAMES = ("panda_link8", "panda_hand", "panda_hand_tcp")
 
 ROBOT_CONTYPE, ROBOT_CONAFFINITY = 1, 0
-TOUCH_CONTYPE, TOUCH_CONAFFINITY = 0, 1  # head and table: collide with the robot only
+TOUCH_CONTYPE, TOUCH_CONAFFINITY = 0, 1  # body parts and table: collide with the robot only
 
 TABLE_SIZE = (1.4, 1.2, 0.04)  # m, full extents; top surface at z = 0 (the robot base stands on it)
 TABLE_CENTRE = (0.35, 0.0, -0.02)
@@ -65,21 +67,50 @@ class BoxGeom:
     attach: str = "world"
 
 
+@dataclass(frozen=True)
+class PartGeom:
+    """A body part as MuJoCo collides it: a sphere (length 0) or a capsule of this radius and length (m)."""
+
+    name: str
+    radius: float
+    length: float = 0.0
+
+
+@dataclass(frozen=True)
+class Mismatch:
+    """The plant's differences from the URDF the controller uses: a point payload (kg) at payload_com
+    in the flange frame panda_link8, per-link (panda_link1..7) mass and inertia factors, per-joint
+    friction loss (Nm) and armature (kg m^2)."""
+
+    payload_mass_kg: float = 0.0
+    payload_com: Sequence[float] = (0.0, 0.0, 0.0)
+    link_mass_scale: Sequence[float] = (1.0,) * 7
+    joint_friction_nm: Sequence[float] = (0.0,) * 7
+    armature: Sequence[float] = (0.0,) * 7
+
+
+PAYLOAD_RADIUS = 0.03  # m: the payload's inertia is a solid sphere's of this radius (MuJoCo needs one)
+
+
 class Plant:
     """One MuJoCo model and data for an episode."""
 
     def __init__(
         self,
         urdf: str | Path,
-        head_radius: float,
+        parts: float | Sequence[PartGeom],
         *,
         tip: str = "panda_link8",
         link_order: Iterable[str] | None = None,
         boxes: Iterable[BoxGeom] = (),
         timestep: float = 0.001,
+        mismatch: Mismatch = Mismatch(),
     ) -> None:
-        """urdf: the robot; head_radius: the head sphere's radius (m); link_order: body names in the order
-        truth() reports them (default: every robot body with a capsule collision geom, in tree order)."""
+        """urdf: the robot; parts: the body parts (a number r: one sphere "head" of radius r); link_order:
+        body names in the order truth() reports them (default: every robot body with a capsule collision
+        geom, in tree order)."""
+        if not isinstance(parts, Sequence):
+            parts = [PartGeom("head", float(parts))]
         try:
             spec = mujoco.MjSpec.from_file(str(urdf))
         except ValueError as e:
@@ -100,9 +131,10 @@ class Plant:
         for j in spec.joints:
             if j.type != mujoco.mjtJoint.mjJNT_HINGE:
                 raise PlantError(f"{urdf}: joint {j.name} is not revolute")
+            i = len(self.joint_names)
             j.damping = np.zeros_like(j.damping)  # MuJoCo 4 keeps polynomial damping coefficients
-            j.armature = 0.0
-            j.frictionloss = 0.0
+            j.armature = float(mismatch.armature[i])
+            j.frictionloss = float(mismatch.joint_friction_nm[i])
             j.limited = mujoco.mjtLimited.mjLIMITED_TRUE
             effort = float(j.actfrcrange[1])
             if not effort > 0:
@@ -126,6 +158,20 @@ class Plant:
                     if g.type == mujoco.mjtGeom.mjGEOM_CAPSULE and b.name not in capsule_bodies:
                         capsule_bodies.append(b.name)
 
+        for i, scale in enumerate(mismatch.link_mass_scale):
+            link = spec.body(f"panda_link{i + 1}")
+            if link is None:
+                raise PlantError(f"{urdf}: no body panda_link{i + 1} to scale (plant.link_mass_scale)")
+            link.mass *= float(scale)
+            link.inertia = [float(scale) * x for x in link.inertia]
+        if mismatch.payload_mass_kg > 0:
+            inertia = 0.4 * mismatch.payload_mass_kg * PAYLOAD_RADIUS**2
+            payload = spec.body("panda_link8").add_body(name="payload")
+            payload.explicitinertial = True
+            payload.ipos = list(mismatch.payload_com)
+            payload.mass = mismatch.payload_mass_kg
+            payload.inertia = [inertia] * 3
+
         world = spec.worldbody
         world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=[s / 2 for s in TABLE_SIZE],
                        pos=list(TABLE_CENTRE), rgba=list(TABLE_RGBA),
@@ -138,10 +184,12 @@ class Plant:
             parent.add_geom(name=box.name, type=mujoco.mjtGeom.mjGEOM_BOX,
                             size=[s / 2 for s in box.size], pos=list(box.position), rgba=list(box.rgba),
                             contype=0, conaffinity=0, density=0.0)
-        head = world.add_body(name="head", mocap=True, pos=[0, 0, -10])
-        head.add_geom(name="head", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[head_radius, 0, 0],
-                      rgba=[0.95, 0.75, 0.6, 0.6], contype=TOUCH_CONTYPE, conaffinity=TOUCH_CONAFFINITY,
-                      density=0.0)
+        for part in parts:
+            body = world.add_body(name=part.name, mocap=True, pos=[0, 0, -10])
+            capsule = part.length > 0
+            body.add_geom(name=part.name, type=mujoco.mjtGeom.mjGEOM_CAPSULE if capsule else mujoco.mjtGeom.mjGEOM_SPHERE,
+                          size=[part.radius, part.length / 2, 0], rgba=[0.95, 0.75, 0.6, 0.6],
+                          contype=TOUCH_CONTYPE, conaffinity=TOUCH_CONAFFINITY, density=0.0)
         ref = world.add_body(name="ee_reference", mocap=True)
         ref.add_geom(name="ee_reference", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.01, 0, 0],
                      rgba=[0.1, 0.8, 0.1, 0.5], contype=0, conaffinity=0, density=0.0)
@@ -152,11 +200,12 @@ class Plant:
             raise PlantError(f"{urdf}: MuJoCo cannot compile the scene: {str(e).strip()}") from None
         self.data = mujoco.MjData(self.model)
         m = self.model
-        self.head_radius = float(head_radius)
+        self.part_names = [p.name for p in parts]
+        self.part_radius = np.array([p.radius for p in parts])
         self.tip = tip
         self.tip_body = m.body(tip).id
-        self.head_geom = m.geom("head").id
-        self.head_mocap = m.body_mocapid[m.body("head").id]
+        self.part_geoms = np.array([m.geom(p.name).id for p in parts], dtype=int)
+        self.part_mocaps = np.array([m.body_mocapid[m.body(p.name).id] for p in parts], dtype=int)
         self.ref_mocap = m.body_mocapid[m.body("ee_reference").id]
         self.qpos_adr = np.array([m.jnt_qposadr[m.joint(n).id] for n in self.joint_names])
         self.dof_adr = np.array([m.jnt_dofadr[m.joint(n).id] for n in self.joint_names])
@@ -169,11 +218,24 @@ class Plant:
         self.link_bodies = np.array([m.geom_bodyid[g] for g in self.link_geoms], dtype=int)
         self.link_radius = m.geom_size[self.link_geoms, 0].copy()
         self.link_half = m.geom_size[self.link_geoms, 1].copy()
-        robot_geom = np.zeros(m.ngeom, dtype=bool)
-        robot_geom[[g for g in range(m.ngeom) if m.geom_bodyid[g] in self._robot_body_ids()]] = True
-        self._robot_geom = robot_geom
+        # contact lookups: geom -> part index, geom -> link index (-1: neither)
+        self._geom_part = np.full(m.ngeom, -1, dtype=int)
+        self._geom_part[self.part_geoms] = np.arange(len(parts))
+        self._geom_link = np.full(m.ngeom, -1, dtype=int)
+        robot_bodies_ids = self._robot_body_ids()
+        for g in range(m.ngeom):
+            if m.geom_bodyid[g] in robot_bodies_ids and (m.geom_contype[g] or m.geom_conaffinity[g]):
+                hits = np.flatnonzero(self.link_bodies == m.geom_bodyid[g])
+                if hits.size == 0:
+                    raise PlantError(f"{urdf}: colliding geom {m.geom(g).name!r} on body "
+                                     f"{m.body(m.geom_bodyid[g]).name!r}, which has no link capsule")
+                self._geom_link[g] = int(hits[0])
 
-        self.head_velocity = np.zeros(3)
+        self._a = np.zeros((len(parts), 3))  # the parts' segments and velocities at the current tick
+        self._b = np.zeros((len(parts), 3))
+        self._va = np.zeros((len(parts), 3))
+        self._vb = np.zeros((len(parts), 3))
+        self._jacr = np.zeros((3, m.nv))
         self._warnings = np.zeros(len(_WARNINGS), dtype=int)
         self._jacp = np.zeros((3, m.nv))
         self._fromto = np.zeros(6)
@@ -195,37 +257,43 @@ class Plant:
                 return g
         raise PlantError(f"link {body!r} has no capsule collision geom")
 
-    def reset(self, q0: F64, head_position: F64, head_velocity: F64 | None = None) -> None:
-        """Start an episode at rest at q0 with the head at head_position."""
+    def reset(self, q0: F64, a: F64, va: F64 | None = None, b: F64 | None = None, vb: F64 | None = None) -> None:
+        """Start an episode at rest at q0 with the parts where `set_parts` puts them."""
         q0 = np.asarray(q0, dtype=float)
         if q0.shape != (len(self.joint_names),) or not np.all(np.isfinite(q0)):
             raise PlantError(f"q0 must be {len(self.joint_names)} finite values, got {q0}")
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[self.qpos_adr] = q0
-        self.set_head(head_position, np.zeros(3) if head_velocity is None else head_velocity)
+        self.set_parts(a, va, b, vb)
         mujoco.mj_forward(self.model, self.data)
         self._warnings[:] = self._read_warnings()
         self._check("reset")
 
     # ---- the tick ----------------------------------------------------------------------------
-    def set_head(self, position: F64, velocity: F64) -> None:
-        """Moves the mocap head; its velocity is kept for the truth's relative velocity (a mocap body
-        has no velocity of its own in MuJoCo)."""
-        position = np.asarray(position, dtype=float)
-        velocity = np.asarray(velocity, dtype=float)
-        if not (np.all(np.isfinite(position)) and np.all(np.isfinite(velocity))):
-            raise PlantError(f"t = {self.time:.3f} s: non-finite head state {position}, {velocity}")
-        self.data.mocap_pos[self.head_mocap] = position
-        self.head_velocity = velocity.copy()
+    def set_parts(self, a: F64, va: F64 | None = None, b: F64 | None = None, vb: F64 | None = None) -> None:
+        """Moves the parts' mocap bodies: segment ends a, b (P, 3) (b = a, or omitted, for spheres; one
+        part may be given as (3,)), with their velocities, kept for the truth's relative velocities (a
+        mocap body has no velocity of its own in MuJoCo)."""
+        n = self.part_geoms.size
+        a = np.asarray(a, dtype=float).reshape(n, 3)
+        b = a if b is None else np.asarray(b, dtype=float).reshape(n, 3)
+        va = np.zeros((n, 3)) if va is None else np.asarray(va, dtype=float).reshape(n, 3)
+        vb = va if vb is None else np.asarray(vb, dtype=float).reshape(n, 3)
+        if not all(np.all(np.isfinite(x)) for x in (a, b, va, vb)):
+            raise PlantError(f"t = {self.time:.3f} s: non-finite body part state {a}, {b}, {va}, {vb}")
+        self._a[:], self._b[:], self._va[:], self._vb[:] = a, b, va, vb
+        self.data.mocap_pos[self.part_mocaps] = (a + b) / 2
+        self.data.mocap_quat[self.part_mocaps] = _z_to(b - a)
 
     def set_reference(self, position: F64, quat: F64) -> None:
         """Moves the visual end-effector reference marker."""
         self.data.mocap_pos[self.ref_mocap] = position
         self.data.mocap_quat[self.ref_mocap] = quat
 
-    def begin_tick(self, head_position: F64, head_velocity: F64) -> None:
-        """Sets the head and runs mj_step1: positions, velocities, kinematics and contacts at time t."""
-        self.set_head(head_position, head_velocity)
+    def begin_tick(self, a: F64, va: F64 | None = None, b: F64 | None = None, vb: F64 | None = None) -> None:
+        """Sets the parts (as set_parts) and runs mj_step1: positions, velocities, kinematics and contacts
+        at time t."""
+        self.set_parts(a, va, b, vb)
         mujoco.mj_step1(self.model, self.data)
         self._check("mj_step1")
         self._in_tick = True
@@ -280,47 +348,76 @@ class Plant:
     def qd(self) -> F64:
         return self.data.qvel[self.dof_adr].copy()
 
+    def moving_mass(self) -> float:
+        """Total mass of the robot's moving bodies (kg) without the payload: ISO/TS 15066's M."""
+        m = self.model
+        moving = [b for b in self._robot_body_ids() if m.body_weldid[b] != 0 and m.body(b).name != "payload"]
+        return float(m.body_mass[moving].sum())
+
     def tip_pose(self) -> tuple[F64, F64]:
         """True tip position (3,) and quaternion [w, x, y, z] from MuJoCo's kinematics."""
         return self.data.xpos[self.tip_body].copy(), self.data.xquat[self.tip_body].copy()
 
-    def head_position(self) -> F64:
-        return self.data.mocap_pos[self.head_mocap].copy()
+    def part_velocities(self) -> F64:
+        """The parts' centre velocities (P, 3), as last set."""
+        return (self._va + self._vb) / 2
+
+    def part_positions(self) -> F64:
+        """The parts' centres (P, 3) as MuJoCo has them."""
+        return self.data.mocap_pos[self.part_mocaps].copy()
 
     # ---- ground truth ------------------------------------------------------------------------
-    def truth(self) -> dict[str, F64 | int]:
-        """Per link (in link_names order), from MuJoCo's state at the current kinematics:
-        surface: signed head-to-capsule surface distance (mj_geomDistance; < 0 is penetration);
-        centre: distance from the head centre to the closest point of the link's segment (the paper's
-        |Delta rho_i|; equals surface + r_o + r_link for a sphere and a capsule);
-        closing: d/dt of centre, (rho_i - p_o)/|.| . (v(rho_i) - v_o), v(rho_i) = mj_jac(rho_i) qvel;
-        point: rho_i (n, 3); fromto: (n, 6) closest surface points (head, link);
-        contacts: number of head-robot contacts in data.contact."""
+    def truth(self) -> dict[str, F64]:
+        """Per (part, link) pair, (P, L) in part and link_names order, from MuJoCo's state at the current
+        kinematics:
+        centre: distance between the closest points of the part's segment (a point for a sphere) and the
+        link's segment (the paper's |Delta rho_i|, with the obstacle's closest point where the part is a
+        capsule);
+        surface: signed surface distance, centre - r_part - r_link (< 0 is penetration); exact for
+        spheres and capsules (tests check it against mj_geomDistance);
+        closing: d/dt of centre, n . (v(rho_i) - v_part(rho_o)), v(rho_i) from the link body's twist;
+        rel_speed: |v(rho_i) - v_part(rho_o)|, the relative speed of the closest points;
+        point: rho_i (P, L, 3); part_point: rho_o (P, L, 3);
+        contacts: (P, L) MuJoCo contacts between the part's geom and the link's geoms."""
         m, d = self.model, self.data
-        n = self.link_geoms.size
-        surface = np.empty(n)
-        fromto = np.empty((n, 6))
-        p_o = d.geom_xpos[self.head_geom]
-        for i, g in enumerate(self.link_geoms):
-            surface[i] = mujoco.mj_geomDistance(m, d, self.head_geom, int(g), 10.0, self._fromto)
-            fromto[i] = self._fromto
-        # closest point of each capsule's segment (the geom's z axis, half-length size[1])
-        centre_g = d.geom_xpos[self.link_geoms]
+        c = d.geom_xpos[self.link_geoms]
         axis = d.geom_xmat[self.link_geoms][:, [2, 5, 8]]
-        s = np.clip(np.einsum("ij,ij->i", p_o - centre_g, axis), -self.link_half, self.link_half)
-        point = centre_g + s[:, None] * axis
-        delta = point - p_o
-        centre = np.linalg.norm(delta, axis=1)
-        v_point = np.empty((n, 3))
+        la, lb = c - self.link_half[:, None] * axis, c + self.link_half[:, None] * axis
+        s, t = closest_segment_points(la[None], lb[None], self._a[:, None], self._b[:, None])
+        point = la[None] + s[..., None] * (lb - la)[None]
+        part_point = self._a[:, None] + t[..., None] * (self._b - self._a)[:, None]
+        delta = point - part_point
+        centre = np.linalg.norm(delta, axis=-1)
+        surface = centre - self.part_radius[:, None] - self.link_radius[None, :]
+        n_links = self.link_geoms.size
+        v_origin, omega = np.empty((n_links, 3)), np.empty((n_links, 3))
+        origin = d.xpos[self.link_bodies]
         for i, b in enumerate(self.link_bodies):
-            mujoco.mj_jac(m, d, self._jacp, None, point[i], int(b))
-            v_point[i] = self._jacp @ d.qvel
-        rate = np.einsum("ij,ij->i", delta, v_point - self.head_velocity)
-        closing = np.divide(rate, centre, out=np.zeros(n), where=centre > 0)
+            mujoco.mj_jac(m, d, self._jacp, self._jacr, origin[i], int(b))
+            v_origin[i], omega[i] = self._jacp @ d.qvel, self._jacr @ d.qvel
+        v_point = v_origin[None] + np.cross(omega[None], point - origin[None])
+        v_part = self._va[:, None] + t[..., None] * (self._vb - self._va)[:, None]
+        v_rel = v_point - v_part
+        rate = np.einsum("plk,plk->pl", delta, v_rel)
+        closing = np.divide(rate, centre, out=np.zeros_like(centre), where=centre > 0)
+        contacts = np.zeros(centre.shape, dtype=int)
         pairs = d.contact.geom[: d.ncon]
-        head_robot = ((pairs[:, 0] == self.head_geom) & self._robot_geom[pairs[:, 1]]) | (
-            (pairs[:, 1] == self.head_geom) & self._robot_geom[pairs[:, 0]]
-        )
-        contacts = int(np.count_nonzero(head_robot))
-        return {"surface": surface, "centre": centre, "closing": closing, "point": point,
-                "fromto": fromto, "contacts": contacts}
+        if pairs.size:
+            part = np.maximum(self._geom_part[pairs[:, 0]], self._geom_part[pairs[:, 1]])
+            link = np.maximum(self._geom_link[pairs[:, 0]], self._geom_link[pairs[:, 1]])
+            hit = (part >= 0) & (link >= 0)
+            np.add.at(contacts, (part[hit], link[hit]), 1)
+        return {"surface": surface, "centre": centre, "closing": closing,
+                "rel_speed": np.linalg.norm(v_rel, axis=-1), "point": point, "part_point": part_point,
+                "contacts": contacts}
+
+
+def _z_to(e: F64) -> F64:
+    """Unit quaternions [w, x, y, z] (P, 4) that turn the z axis onto each row of e (P, 3) (identity
+    for a zero row: a sphere)."""
+    norm = np.linalg.norm(e, axis=1)
+    u = np.where(norm[:, None] > 0, e / np.where(norm > 0, norm, 1.0)[:, None], [0.0, 0.0, 1.0])
+    q = np.stack([1.0 + u[:, 2], -u[:, 1], u[:, 0], np.zeros(len(u))], axis=1)
+    flipped = q[:, 0] < 1e-9  # u = -z: any half turn about a horizontal axis
+    q[flipped] = [0.0, 1.0, 0.0, 0.0]
+    return q / np.linalg.norm(q, axis=1)[:, None]

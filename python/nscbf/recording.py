@@ -60,6 +60,7 @@ SERIES: dict[str, tuple[str, str]] = {
     "h": ("/truth", "links.h"),
     "truth_h_min": ("/truth", "h_min"),
     "contacts": ("/truth", "contacts"),
+    "safety_distance_t": ("/truth", "safety_distance"),
     "ctrl_h_min": ("/safety", "h_min"),
     "qp_active": ("/safety", "qp_active"),
     "qp_infeasible": ("/safety", "infeasible"),
@@ -396,7 +397,17 @@ def aligned_series(rec: Recording, names: Iterable[str], *, missing_ok: bool = F
 def series_for_metrics(rec: Recording) -> dict[str, np.ndarray]:
     """Exactly the per-tick arrays compute_metrics takes (python/nscbf/metrics.py), from the recording."""
     s = aligned_series(rec, METRICS_SERIES)
-    return {n: s[n] for n in METRICS_SERIES}
+    out = {n: s[n] for n in METRICS_SERIES}
+    # per-tick D_s of the part /truth reports at each link (recordings before people lack it)
+    out.update({k: v for k, v in aligned_series(rec, ["safety_distance_t"], missing_ok=True).items() if k != "t"})
+    return out
+
+
+def _metric_parts(rec: Recording) -> list[str]:
+    """The one name of /truth's per-link values: the episode's part, or, with several parts, a name
+    saying that each link has its own closest part (the per-part metrics need the episode's series)."""
+    parts = json.loads(rec.metadata.get("truth", {}).get("parts", '["operator/head"]'))
+    return parts if len(parts) == 1 else ["closest part per link"]
 
 
 def metrics_params(rec: Recording) -> dict[str, Any]:
@@ -409,6 +420,7 @@ def metrics_params(rec: Recording) -> dict[str, Any]:
     try:
         return {"a_br": float(md["a_br"]), "safety_distance": np.asarray(json.loads(md["safety_distance"]), float),
                 "q_mid": np.asarray(json.loads(md["q_mid"]), float), "dt": float(md["dt"]),
-                "tank_delta": float(md["tank_delta"]), "qd_max": np.asarray(json.loads(md["qd_max"]), float)}
+                "tank_delta": float(md["tank_delta"]), "qd_max": np.asarray(json.loads(md["qd_max"]), float),
+                "parts": _metric_parts(rec)}
     except (ValueError, TypeError) as e:
         raise RecordingError(f"{rec.path}: metadata {METRICS_RECORD}: {e}") from None

@@ -142,7 +142,11 @@ def distances_figure(ep: Episode) -> Figure:
     """Head-centre-to-segment distance D_i per link capsule (MuJoCo truth), its safety distance
     D_s,i = r_i + r_o dashed, the QP's active intervals shaded."""
     s, t = ep.series, ep.series["t"]
-    centre, ds = s["centre"], np.asarray(ep.params["safety_distance"])
+    centre = s["centre"]
+    # D_s,i per tick: with several body parts it is that of the part /truth reports at the link
+    ds_t = s["safety_distance_t"] if "safety_distance_t" in s else \
+        np.broadcast_to(np.asarray(ep.params["safety_distance"], float).reshape(-1)[-centre.shape[1]:], centre.shape)
+    ds = ds_t.min(axis=0)
     links = ep.rec.links or [f"capsule {i}" for i in range(centre.shape[1])]
     cols = 4
     rows = -(-centre.shape[1] // cols)
@@ -156,12 +160,12 @@ def distances_figure(ep: Episode) -> Figure:
         first = i == 0
         if ep.rec.variant == "ns_qp":  # only ns_qp applies the QP; the others only evaluate its rows
             _shade(ax, "active", ep.metrics["qp_active_intervals"], "QP constraint (34) active" if first else None)
-        ax.fill_between(t, centre[:, i], ds[i], where=centre[:, i] < ds[i], color=INFEASIBLE_COLOUR, alpha=0.35,
-                        lw=0, label="D_i < D_s,i" if first else None)
+        ax.fill_between(t, centre[:, i], ds_t[:, i], where=centre[:, i] < ds_t[:, i], color=INFEASIBLE_COLOUR,
+                        alpha=0.35, lw=0, label="D_i < D_s,i" if first else None)
         _line(ax, f"centre[{i}]", t, centre[:, i], color="tab:blue", lw=1.4,
               label="D_i: head centre to link segment (MuJoCo truth)" if first else None)
-        ax.axhline(ds[i], color="tab:red", ls="--", lw=1.0,
-                   label="D_s,i = r_i + r_o (safety distance)" if first else None).set_gid(f"safety_distance[{i}]")
+        _line(ax, f"safety_distance[{i}]", t, ds_t[:, i], color="tab:red", ls="--", lw=1.0,
+              label="D_s,i = r_i + r_o (safety distance)" if first else None)
         ax.set_title(f"{links[i]}\nD_s,i = {ds[i]:.3f} m, min D_i = {np.nanmin(centre[:, i]):.3f} m", fontsize=8)
         ax.set_ylim(0.0, 1.05 * max(top, float(ds.max())))
         ax.grid(True, alpha=0.3)

@@ -1,12 +1,17 @@
 """Runs episodes: scenario -> native controller + MuJoCo plant in the loop -> MCAP recording + metrics.
 
+Before the first tick: the people's true motion (nscbf.people) and the tracker's estimate of it
+(nscbf.sensing) are precomputed for every tick, and so are the controller's obstacle rows (the sphere
+cover of the estimated parts).
+
 Per tick k (t = k dt):
-  1. head reference from the script; `plant.begin_tick` moves the mocap head and runs mj_step1
-  2. the sensor reads q, qd (exact for now: `Sensor` is the seam for noise and latency)
-  3. tau = controller.step(t, q, qd, task reference, obstacles)
+  1. the parts' true poses from the script; `plant.begin_tick` moves their mocaps and runs mj_step1
+  2. the encoders read q, qd (with the [sensor] table's noise)
+  3. tau = controller.step(t, q, qd, task reference, obstacles from the estimate)
   4. ground truth from MuJoCo at the same state (distances, closing speeds, contacts, true tip pose)
   5. recorder: /joint_states, /controller, /safety every tick, /tf and /scene every 10 ms, /truth every
-     tick, /log on QP activation, deactivation and infeasibility
+     tick (per link, for the part with the smallest h there), /people (every part's truth beside its
+     estimate) every 10 ms, /log on QP activation, deactivation and infeasibility
   6. plant.step(tau): mj_step2 integrates to t + dt (PlantError on any MuJoCo warning)
 
 All input is checked (scenario, URDF, q0, controller settings, variant, output folder) before any file is
@@ -44,7 +49,10 @@ from nscbf.errors import EpisodeError, PlantError, ScenarioError
 from nscbf.metrics import barrier, compute_metrics, json_ready, main_task_deviation
 from nscbf.recording import PARTIAL_SUFFIX
 from nscbf.signals import signals_deferred
-from nscbf.plant import BoxGeom, Plant
+from nscbf.people import PartMotion, SphereCover, part_motion
+from nscbf.plant import BoxGeom, Mismatch, PartGeom, Plant
+from nscbf.sensing import joint_noise, tracked
+from nscbf.severity import contact_list, contact_summary
 from nscbf.trajectory import Trajectory, quat_from_matrix, quat_from_rpy
 
 #: `--variant all` runs no_qp first so that the others' main-task deviation can be computed against it.
@@ -52,13 +60,27 @@ ALL_ORDER = ("no_qp", "ns_qp", "no_ns")
 VISUAL_RATE_HZ = 100
 #: With --live, the loop waits for the wall clock every this many ticks (10 ms at 1 kHz).
 LIVE_PACE_EVERY = 10
+#: every body part's truth beside the controller's estimate, at VISUAL_RATE_HZ
+PEOPLE_TOPIC = "/people"
 
-class Sensor:
-    """What the controller sees of the joint state. Exact for now; the seam for noise and latency."""
-
-    def read(self, t: float, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return q, qd
-
+_VEC3 = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
+PEOPLE_SCHEMA = {
+    "title": "nscbf people",
+    "description": "Every body part at the tick: its true segment (a = b for a sphere) beside the estimate "
+    "the controller got from the sensor, in the order of the metadata truth.parts.",
+    "type": "object",
+    "properties": {
+        "t": {"type": "number"},
+        "parts": {"type": "array", "items": {"type": "object", "properties": {
+            "name": {"type": "string", "description": "person/part"},
+            "true_a": _VEC3, "true_b": _VEC3, "estimate_a": _VEC3, "estimate_b": _VEC3,
+            "estimate_error_m": {"type": "number", "description": "max over both ends of |estimate - truth| (m)"},
+            "estimate_age_s": {"type": "number", "description": "time since the capture the estimate comes from (s)"},
+            "h_min": {"type": "number", "description": "truth barrier, min over links, of this part"},
+        }}},
+    },
+    "required": ["t", "parts"],
+}
 
 @dataclass
 class EpisodeResult:
@@ -187,18 +209,23 @@ def task_trajectory(sc: scn.Scenario, model: Any) -> Trajectory:
 
 
 def head_trajectory(sc: scn.Scenario) -> Trajectory:
-    w = sc.head.waypoints
+    """The legacy [head]'s centre (people[0]'s root)."""
+    w = sc.people[0].root
     return Trajectory(np.array([x.t for x in w]), np.array([x.position for x in w]))
 
 
 def make_plant(sc: scn.Scenario, model: Any) -> Plant:
-    """The MuJoCo plant of a scenario; truth is reported in the order of the model's capsules. What MuJoCo
-    refuses is a ScenarioError naming the scenario file and the URDF."""
+    """The MuJoCo plant of a scenario; truth is reported in the order of the model's capsules and of
+    sc.parts. What MuJoCo refuses is a ScenarioError naming the scenario file and the URDF."""
     links = [c["link"] for c in model.capsules()]
     boxes = [BoxGeom(b.name, b.position, b.size, b.rgba, b.attach) for b in sc.boxes]
+    parts = [PartGeom(name, part.contact_radius, part.length if part.shape == "capsule" else 0.0)
+             for name, (_, part) in zip(sc.part_names, sc.parts)]
+    pm = sc.plant
+    mismatch = Mismatch(pm.payload_mass_kg, pm.payload_com, pm.link_mass_scale, pm.joint_friction_nm, pm.armature)
     try:
-        return Plant(sc.robot.urdf, sc.head.contact_radius, tip=sc.robot.tip, link_order=links, boxes=boxes,
-                     timestep=sc.dt)
+        return Plant(sc.robot.urdf, parts, tip=sc.robot.tip, link_order=links, boxes=boxes, timestep=sc.dt,
+                     mismatch=mismatch)
     except PlantError as e:
         raise ScenarioError(f"{sc.path}: robot.urdf: {e}") from None
 
@@ -208,11 +235,12 @@ def make_plant(sc: scn.Scenario, model: Any) -> Plant:
 SERIES_MEMORY_LIMIT_BYTES = 4 << 30
 
 
-def series_bytes_per_tick(links: int) -> int:
-    """What one tick costs in memory: the series (_allocate), the task's and the head's sampled references
-    (14 floats each: t, position, quaternion, linear and angular velocity) and the time grid."""
-    series = sum(a.nbytes for a in _allocate(1, links).values())
-    return series + 2 * 8 * 14 + 8
+def series_bytes_per_tick(parts: int, links: int, obstacles: int) -> int:
+    """What one tick costs in memory: the series (_allocate), the task's sampled reference (14 floats:
+    t, position, quaternion, linear and angular velocity), the parts' true and estimated motion (4 x 3
+    floats each, and the estimate's age), the obstacle rows (7 floats each) and the time grid."""
+    series = sum(a.nbytes for a in _allocate(1, parts, links).values())
+    return series + 8 * 14 + 2 * 8 * 12 * parts + 8 * parts + 8 * 7 * obstacles + 8
 
 
 def episode_parts(sc: scn.Scenario, variant: str) -> tuple[Any, Any, Plant]:
@@ -225,7 +253,12 @@ def episode_parts(sc: scn.Scenario, variant: str) -> tuple[Any, Any, Plant]:
         controller.reset(np.asarray(sc.robot.q0, dtype=float))
     except ValueError as e:  # e.g. a q0 at which the tip Jacobian is singular
         raise ScenarioError(f"{sc.path}: robot.q0: {e}") from None
-    per_tick = series_bytes_per_tick(len(model.capsules()))
+    cover = SphereCover(sc.parts)
+    max_obstacles = int(controller_settings(controller)["max_obstacles"])
+    if cover.size > max_obstacles:
+        raise ScenarioError(f"{sc.path}: controller.max_obstacles: the people's parts need {cover.size} obstacle "
+                            f"spheres (capsules are covered by several, docs/people.md), more than {max_obstacles}")
+    per_tick = series_bytes_per_tick(len(sc.parts), len(model.capsules()), cover.size)
     if sc.steps * per_tick > SERIES_MEMORY_LIMIT_BYTES:
         limit = SERIES_MEMORY_LIMIT_BYTES // per_tick
         raise ScenarioError(
@@ -244,7 +277,9 @@ def metadata(sc: scn.Scenario, variant: str, links: list[str], controller: Any, 
     return {
         "controller": {"settings": json.dumps(settings)},
         "metrics": {"a_br": repr(float(settings["safety"]["a_br"])),
-                    "safety_distance": json.dumps(np.asarray(safety_distance).tolist()),
+                    # (L,) with one body part, as before people; (P, L) with several
+                    "safety_distance": json.dumps((safety_distance[0] if len(safety_distance) == 1
+                                                   else safety_distance).tolist()),
                     "q_mid": json.dumps(np.asarray(model.q_mid).tolist()), "dt": repr(sc.dt),
                     "tank_delta": repr(float(settings["safety"]["tank"]["delta"])),
                     "qd_max": json.dumps(np.asarray(model.qd_max).tolist())},
@@ -252,13 +287,14 @@ def metadata(sc: scn.Scenario, variant: str, links: list[str], controller: Any, 
                      "duration_s": repr(sc.duration), "control_rate_hz": str(sc.control_rate_hz)},
         "run": {"variant": variant, "nscbf": nscbf.__version__, "mujoco": mujoco.__version__,
                 "numpy": np.__version__, "python": platform.python_version()},
-        "truth": {"links": json.dumps(links)},
+        "truth": {"links": json.dumps(links), "parts": json.dumps(sc.part_names),
+                  "regions": json.dumps([part.region for _, part in sc.parts])},
     }
 
 
 def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, progress: bool = True,
-                stem: str | None = None, sensor: Sensor | None = None, record: bool = True,
-                step_trace: Any = None, live: Live | None = None) -> EpisodeResult:
+                stem: str | None = None, record: bool = True, step_trace: Any = None,
+                live: Live | None = None) -> EpisodeResult:
     """One closed-loop episode. Writes OUT/<stem>.mcap and OUT/<stem>.metrics.json. A failure during the
     episode is logged in the recording, stored in the result's `error` and in the metrics file
     (`error` key); it does not raise. With record=False it writes nothing (out_dir is unused) and only
@@ -266,19 +302,23 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
     (nscbf.trace.StepTrace) collects every controller call for the Rust tick timer."""
     stem = stem or sc.name
     model, controller, plant = episode_parts(sc, variant)
-    sensor = sensor or Sensor()
-    links = plant.link_names
+    links, parts = plant.link_names, sc.part_names
     settings = controller_settings(controller)
     a_br = float(settings["safety"]["a_br"])
     tank_delta = float(settings["safety"]["tank"]["delta"])
     r_links = np.array([c["radius"] for c in model.capsules()])
-    safety_distance = r_links + sc.head.radius
+    # D_s per (part, link): the part's protective radius and the link's (the truth barrier's)
+    safety_distance = np.array([part.radius for _, part in sc.parts])[:, None] + r_links[None, :]
 
     n = sc.steps
     t_grid = np.arange(n) * sc.dt
     ref = task_trajectory(sc, model).sample(t_grid)
-    head = head_trajectory(sc).sample(t_grid)
-    series = _allocate(n, len(links))
+    truth_motion = part_motion(sc, t_grid)
+    estimate, estimate_age = tracked(sc.sensor, truth_motion, parts, sc.dt, sc.seed)
+    cover = SphereCover(sc.parts)
+    obstacle_rows = cover.obstacles(estimate.a, estimate.b, estimate.va, estimate.vb)  # (n, M, 7)
+    encoder_noise = joint_noise(sc.sensor, n, sc.seed)
+    series = _allocate(n, len(parts), len(links))
     series["t"][:] = t_grid
     series["ref_position"][:] = ref.position
     series["ref_quat"][:] = ref.quat
@@ -294,9 +334,9 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
         metrics_path.unlink(missing_ok=True)  # stale: it would describe the previous run
         recorder = nscbf.Recorder(str(partial_path), model,
                                   metadata(sc, variant, links, controller, model, safety_distance))
-    obstacles = np.zeros((1, 7))
-    obstacles[0, 6] = sc.head.radius
+    tm = truth_motion
     visual_every = max(1, round(sc.control_rate_hz / VISUAL_RATE_HZ))
+    cols = np.arange(len(links))
     error: str | None = None
     interrupted: KeyboardInterrupt | None = None
     done = 0
@@ -312,18 +352,20 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
         if record:
             attach_inputs(recorder, sc)
             visuals.log_static_scene(recorder, sc, list(model.link_names))
+            recorder.register_json_channel(PEOPLE_TOPIC, "nscbf.People", json.dumps(PEOPLE_SCHEMA))
         q0 = np.asarray(sc.robot.q0, dtype=float)
-        plant.reset(q0, head.position[0], head.linear_velocity[0])
+        plant.reset(q0, tm.a[0], tm.va[0], tm.b[0], tm.vb[0])
         controller.reset(q0)
         recorder.log(0.0, "info", f"episode start: scenario {sc.name} ({sc.path}), variant {variant}, "
                      f"{n} ticks at {sc.control_rate_hz} Hz, seed {sc.seed}")
         for k in range(n):
             t = float(t_grid[k])
-            plant.begin_tick(head.position[k], head.linear_velocity[k])
+            plant.begin_tick(tm.a[k], tm.va[k], tm.b[k], tm.vb[k])
             plant.set_reference(ref.position[k], ref.quat[k])
-            q, qd = sensor.read(t, plant.q, plant.qd)
-            obstacles[0, :3] = head.position[k]
-            obstacles[0, 3:6] = head.linear_velocity[k]
+            q, qd = plant.q, plant.qd
+            if encoder_noise is not None:
+                q, qd = q + encoder_noise[0][k], qd + encoder_noise[1][k]
+            obstacles = obstacle_rows[k]
             try:
                 tau = controller.step(t, q, qd, ref.position[k], ref.quat[k], ref.linear_velocity[k],
                                       ref.angular_velocity[k], obstacles)
@@ -336,12 +378,18 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
             truth = plant.truth()
             tip_p, tip_q = plant.tip_pose()
             h = _store(series, k, plant, truth, tip_p, tip_q, tel, a_br, safety_distance)
+            worst = np.argmin(h, axis=0)  # per link, the part with the smallest h
 
             if record:
                 recorder.record_tick(t, controller, q, qd, obstacles, ref.position[k], ref.quat[k],
                                      k % visual_every == 0)
-                recorder.record_truth(t, truth["surface"], truth["centre"], truth["closing"], h,
-                                      int(truth["contacts"]), tip_p, tip_q, ref.position[k], ref.quat[k])
+                recorder.record_truth(t, truth["surface"][worst, cols], truth["centre"][worst, cols],
+                                      truth["closing"][worst, cols], h[worst, cols], int(truth["contacts"].sum()),
+                                      tip_p, tip_q, ref.position[k], ref.quat[k], part=[parts[j] for j in worst],
+                                      safety_distance=safety_distance[worst, cols])
+                if k % visual_every == 0:
+                    recorder.log_json(PEOPLE_TOPIC, t, json.dumps(
+                        _people_message(t, parts, tm, estimate, estimate_age, k, h)))
             active, infeasible = bool(tel["qp_active"]), bool(tel["infeasible"])
             if active != prev_active:
                 recorder.log(t, "info", "QP constraint active" if active else "QP constraint inactive")
@@ -374,12 +422,22 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
     if done > 0:
         metrics.update(compute_metrics(series, a_br=a_br, safety_distance=safety_distance,
                                        q_mid=np.asarray(model.q_mid), dt=sc.dt,
-                                       tank_delta=tank_delta, qd_max=np.asarray(model.qd_max)))
+                                       tank_delta=tank_delta, qd_max=np.asarray(model.qd_max),
+                                       parts=parts, links=links))
+        metrics["contact_list"] = contact_list(series, parts, [part.region for _, part in sc.parts], links,
+                                               sc.dt, robot_mass_kg=plant.moving_mass(),
+                                               payload_kg=sc.plant.payload_mass_kg)
+        metrics.update(contact_summary(metrics["contact_list"]))
+        est_err = np.maximum(np.linalg.norm(estimate.a[:done] - tm.a[:done], axis=-1),
+                             np.linalg.norm(estimate.b[:done] - tm.b[:done], axis=-1))
+        metrics["estimate_error_max_m"] = float(est_err.max())
+        metrics["estimate_age_max_s"] = float(estimate_age[:done].max())
     else:
         metrics.update({"duration_s": 0.0, "steps": 0})
     metrics["wall_s"] = wall
     metrics["steps_per_wall_s"] = done / wall if wall > 0 else None
     metrics["links"] = links
+    metrics["parts"] = parts
     if error is not None:
         metrics["error"] = error
     # A signal from here on must not leave half-written files: the remaining steps take milliseconds.
@@ -484,14 +542,15 @@ def write_json_atomic(path: Path, value: Any) -> None:
 
 # ---- per-tick storage ------------------------------------------------------------------------
 
-def _allocate(n: int, links: int) -> dict[str, np.ndarray]:
+def _allocate(n: int, parts: int, links: int) -> dict[str, np.ndarray]:
+    pl = (n, parts, links)
     return {
         "t": np.zeros(n), "q": np.zeros((n, 7)), "qd": np.zeros((n, 7)), "tau": np.zeros((n, 7)),
         "tip_position": np.zeros((n, 3)), "tip_quat": np.zeros((n, 4)),
         "ref_position": np.zeros((n, 3)), "ref_quat": np.zeros((n, 4)),
-        "head_position": np.zeros((n, 3)),
-        "surface": np.zeros((n, links)), "centre": np.zeros((n, links)), "closing": np.zeros((n, links)),
-        "h": np.zeros((n, links)), "contacts": np.zeros(n, dtype=int),
+        "part_position": np.zeros((n, parts, 3)),
+        "surface": np.zeros(pl), "centre": np.zeros(pl), "closing": np.zeros(pl), "rel_speed": np.zeros(pl),
+        "h": np.zeros(pl), "contact_pairs": np.zeros(pl, dtype=np.int16), "contacts": np.zeros(n, dtype=int),
         "ctrl_h_min": np.zeros(n), "qp_active": np.zeros(n, dtype=bool),
         "qp_infeasible": np.zeros(n, dtype=bool), "tank": np.zeros(n),
         "torque_saturated": np.zeros(n, dtype=bool), "rate_limited": np.zeros(n, dtype=bool),
@@ -507,13 +566,13 @@ def _store(s: dict[str, np.ndarray], k: int, plant: Plant, truth: dict[str, Any]
     s["tau"][k] = tel["tau"]
     s["tip_position"][k] = tip_p
     s["tip_quat"][k] = tip_q
-    s["head_position"][k] = plant.head_position()
-    s["surface"][k] = truth["surface"]
-    s["centre"][k] = truth["centre"]
-    s["closing"][k] = truth["closing"]
+    s["part_position"][k] = plant.part_positions()
+    for key in ("surface", "centre", "closing", "rel_speed"):
+        s[key][k] = truth[key]
     h = barrier(truth["centre"], safety_distance, truth["closing"], a_br)
     s["h"][k] = h
-    s["contacts"][k] = truth["contacts"]
+    s["contact_pairs"][k] = truth["contacts"]
+    s["contacts"][k] = truth["contacts"].sum()
     s["ctrl_h_min"][k] = tel["h_min"]
     s["qp_active"][k] = tel["qp_active"]
     s["qp_infeasible"][k] = tel["infeasible"]
@@ -523,6 +582,18 @@ def _store(s: dict[str, np.ndarray], k: int, plant: Plant, truth: dict[str, Any]
     for key in ("k_n", "d_n", "dk_n", "dd_n", "q_d"):
         s[key][k] = tel[key]
     return h
+
+
+def _people_message(t: float, parts: list[str], truth: PartMotion, est: PartMotion, age: np.ndarray, k: int,
+                    h: np.ndarray) -> dict[str, Any]:
+    """/people: per part, the true and the estimated segment ends, the estimate's error and age, and the
+    part's truth h_min over the links."""
+    err = np.maximum(np.linalg.norm(est.a[k] - truth.a[k], axis=1), np.linalg.norm(est.b[k] - truth.b[k], axis=1))
+    return {"t": t, "parts": [
+        {"name": name, "true_a": truth.a[k, j].tolist(), "true_b": truth.b[k, j].tolist(),
+         "estimate_a": est.a[k, j].tolist(), "estimate_b": est.b[k, j].tolist(),
+         "estimate_error_m": float(err[j]), "estimate_age_s": float(age[k, j]), "h_min": float(h[j].min())}
+        for j, name in enumerate(parts)]}
 
 
 def controller_settings(controller: Any) -> dict[str, Any]:

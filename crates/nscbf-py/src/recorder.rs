@@ -28,8 +28,10 @@ pub(crate) struct PyRecorder {
     // Per-tick buffers, reused so that a tick allocates nothing once they have grown.
     rows: Vec<[f64; 7]>,
     obstacles: Vec<Obstacle>,
-    /// surface, centre, closing, h of /truth.
-    per_link: [Vec<f64>; 4],
+    /// surface, centre, closing, h, safety_distance of /truth.
+    per_link: [Vec<f64>; 5],
+    /// The body part of each link's /truth values.
+    parts: Vec<String>,
 }
 
 impl PyRecorder {
@@ -58,6 +60,7 @@ impl PyRecorder {
                 rows: Vec::new(),
                 obstacles: Vec::new(),
                 per_link: Default::default(),
+                parts: Vec::new(),
             })
         })
     }
@@ -103,9 +106,11 @@ impl PyRecorder {
         })
     }
 
-    /// Writes MuJoCo's ground truth of one tick on /truth (per-link arrays in `links` order).
+    /// Writes MuJoCo's ground truth of one tick on /truth (per-link arrays in `links` order); `part` names
+    /// the body part of each link's values and `safety_distance` their D_s (both optional).
     #[allow(clippy::too_many_arguments)]
-    #[pyo3(signature = (t, surface, centre, closing, h, contacts, tip_position, tip_quat, ref_position, ref_quat))]
+    #[pyo3(signature = (t, surface, centre, closing, h, contacts, tip_position, tip_quat, ref_position, ref_quat,
+                        part=None, safety_distance=None))]
     fn record_truth(
         &mut self,
         t: f64,
@@ -118,11 +123,24 @@ impl PyRecorder {
         tip_quat: Bound<'_, PyAny>,
         ref_position: Bound<'_, PyAny>,
         ref_quat: Bound<'_, PyAny>,
+        part: Option<Vec<String>>,
+        safety_distance: Option<Bound<'_, PyAny>>,
     ) -> PyResult<()> {
-        let Self { recorder, path, per_link, .. } = self;
+        let Self { recorder, path, per_link, parts, .. } = self;
         let rec = recorder.as_mut().ok_or_else(|| value_error(format!("{path}: recorder is closed")))?;
         let n = rec.links().len();
-        let [s, c, cl, hh] = per_link;
+        let [s, c, cl, hh, sd] = per_link;
+        parts.clear();
+        if let Some(names) = part {
+            if names.len() != n {
+                return Err(value_error(format!("part: expected {n} names (one per link), got {}", names.len())));
+            }
+            parts.extend(names);
+        }
+        sd.clear();
+        if let Some(v) = safety_distance {
+            nan_vector_into("safety_distance", &v, n, sd)?;
+        }
         nan_vector_into("surface", &surface, n, s)?;
         nan_vector_into("centre", &centre, n, c)?;
         nan_vector_into("closing", &closing, n, cl)?;
@@ -132,6 +150,8 @@ impl PyRecorder {
             centre: c,
             closing: cl,
             h: hh,
+            part: parts,
+            safety_distance: sd,
             contacts,
             tip_position: vector::<3>("tip_position", &tip_position)?.into(),
             tip_quat: vector::<4>("tip_quat", &tip_quat)?.into(),

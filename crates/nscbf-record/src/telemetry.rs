@@ -21,6 +21,10 @@ pub struct TruthSample<'a> {
     pub closing: &'a [f64],
     /// Barrier (31) on the true state (m/s), per link.
     pub h: &'a [f64],
+    /// The body part ("person/part") each link's values belong to; empty: none named.
+    pub part: &'a [String],
+    /// D_s of that part and link (m), per link; empty: NaN.
+    pub safety_distance: &'a [f64],
     /// Head-robot contacts.
     pub contacts: u32,
     /// True tip position (world, m).
@@ -195,6 +199,12 @@ pub(crate) fn truth(out: &mut proto::Truth, ns: u64, sample: &TruthSample<'_>, l
         l.closing = at(sample.closing, i);
         let h = at(sample.h, i);
         l.h = h as f32;
+        l.safety_distance = at(sample.safety_distance, i);
+        match sample.part.get(i) {
+            Some(p) if *p != l.part => set_string(&mut l.part, p),
+            None if !l.part.is_empty() => l.part.clear(),
+            _ => {}
+        }
         h_min = h_min.min(h);
     }
     out.h_min = h_min as f32;

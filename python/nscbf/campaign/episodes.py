@@ -18,9 +18,9 @@ from nscbf.runner import ALL_ORDER, run_variants
 #: Row fields that depend on the machine and the moment, not on the episode: left out of comparisons.
 WALL_CLOCK_FIELDS = ("wall_s", "steps_per_wall_s")
 #: Metrics that are lists: stored as JSON text in the table.
-JSON_FIELDS = ("qp_active_intervals",)
+JSON_FIELDS = ("qp_active_intervals", "h_min_by_part", "d_min_m_by_part", "contact_list")
 #: Metrics not stored per row (the same for every row; kept in the table's metadata instead).
-DROPPED_FIELDS = ("links", "scenario_file", "scenario", "variant", "seed")
+DROPPED_FIELDS = ("links", "parts", "scenario_file", "scenario", "variant", "seed")
 
 
 @functools.lru_cache(maxsize=4)

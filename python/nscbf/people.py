@@ -1,0 +1,173 @@
+"""People in the cell: preset bodies, each body part's true motion over an episode, the segment
+geometry the truth needs, and the sphere cover through which the controller sees a capsule part.
+
+A person is a root path (minimum-jerk through timed waypoints, like the head always was) and a set of
+body parts placed relative to the root in the person's frame (x forward = world yaw `person.yaw`, z up).
+A part is a sphere (centre c) or a capsule (segment a-b); its own key frames and the person's posture
+key frames ([[people.poses]]) move it relative to the root, minimum-jerk between key frames. A capsule
+keeps its length: its segment is centred between the interpolated ends, along them, with its rest length
+(so a forearm that turns does not shrink half-way).
+
+Everything is precomputed for every tick (`PartMotion`), for the plant (true pose), the truth (segments
+and their velocities) and the sensor (what the tracker would have captured).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from nscbf.errors import ScenarioError
+from nscbf.trajectory import Trajectory
+
+F64 = NDArray[np.float64]
+
+
+def _mirror(parts: list[dict]) -> list[dict]:
+    """The right-hand twins of the left parts (name suffix _l -> _r, y -> -y)."""
+    out = []
+    for p in parts:
+        q = dict(p, name=p["name"][:-2] + "_r")
+        for key in ("position", "from", "to"):
+            if key in q:
+                x, y, z = q[key]
+                q[key] = [x, -y, z]
+        out.append(q)
+    return out
+
+
+_LEFT_ARM = [
+    {"name": "upper_arm_l", "shape": "capsule", "radius": 0.07, "contact_radius": 0.055, "region": "upper_arm",
+     "from": [0.0, 0.20, 0.0], "to": [0.10, 0.22, -0.25]},
+    {"name": "forearm_l", "shape": "capsule", "radius": 0.06, "contact_radius": 0.045, "region": "lower_arm",
+     "from": [0.10, 0.22, -0.25], "to": [0.34, 0.16, -0.29]},
+    {"name": "hand_l", "shape": "sphere", "radius": 0.065, "contact_radius": 0.05, "region": "hand",
+     "position": [0.42, 0.14, -0.30]},
+]
+
+#: Preset bodies (`body = "operator"` in a [[people]] table). The root is the point between the
+#: shoulders; an operator standing at the table (top at z = 0) has it about 0.55 m above the top.
+#: Physical radii (contact_radius) are those of an average adult; the protective radius adds 1.5-3 cm.
+#: Regions are ISO/TS 15066 body regions (nscbf.severity).
+BODIES: dict[str, list[dict]] = {
+    "operator": [
+        {"name": "head", "shape": "sphere", "radius": 0.14, "contact_radius": 0.10, "region": "skull",
+         "position": [0.0, 0.0, 0.25]},
+        {"name": "neck", "shape": "capsule", "radius": 0.07, "contact_radius": 0.055, "region": "neck",
+         "from": [0.0, 0.0, 0.04], "to": [0.0, 0.0, 0.14]},
+        {"name": "torso", "shape": "capsule", "radius": 0.17, "contact_radius": 0.15, "region": "chest",
+         "from": [-0.02, 0.0, -0.10], "to": [-0.02, 0.0, -0.40]},
+        {"name": "pelvis", "shape": "sphere", "radius": 0.17, "contact_radius": 0.15, "region": "pelvis",
+         "position": [-0.02, 0.0, -0.60]},
+        *_LEFT_ARM,
+        *_mirror(_LEFT_ARM),
+    ],
+}
+
+
+@dataclass
+class PartMotion:
+    """Every body part's true world segment at every tick: a, b (N, P, 3), their velocities va, vb
+    (N, P, 3); for a sphere a == b. Parts in Scenario.parts order."""
+
+    a: F64
+    b: F64
+    va: F64
+    vb: F64
+
+
+def part_motion(sc, t_grid: F64) -> PartMotion:
+    """The true motion of every part of `sc` (a Scenario) on the tick grid."""
+    n, parts = t_grid.size, sc.parts
+    a, b = np.zeros((n, len(parts), 3)), np.zeros((n, len(parts), 3))
+    va, vb = np.zeros_like(a), np.zeros_like(a)
+    roots: dict[str, tuple[F64, F64]] = {}
+    for j, (person, part) in enumerate(parts):
+        if person.name not in roots:
+            w = person.root
+            ref = Trajectory(np.array([x.t for x in w]), np.array([x.position for x in w])).sample(t_grid)
+            roots[person.name] = (ref.position, ref.linear_velocity)
+        root_p, root_v = roots[person.name]
+        c, s = math.cos(person.yaw), math.sin(person.yaw)
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        times = np.array([k.t for k in part.keys])
+        ends = [Trajectory(times, np.array([getattr(k, e) for k in part.keys]) @ rot.T).sample(t_grid)
+                for e in ("a", "b")]
+        pa, pb, wa, wb = ends[0].position, ends[1].position, ends[0].linear_velocity, ends[1].linear_velocity
+        if part.shape == "capsule":  # keep the rest length: centre and direction of the interpolated ends
+            mid, vmid = (pa + pb) / 2, (wa + wb) / 2
+            e = pb - pa
+            norm = np.linalg.norm(e, axis=1)
+            if np.any(norm < 1e-3):
+                k = int(np.argmax(norm < 1e-3))
+                raise ScenarioError(f"{sc.path}: people {person.name}, part {part.name}: its key frames fold the "
+                                    f"capsule to a point at t = {t_grid[k]:.3f} s")
+            u = e / norm[:, None]
+            du = ((wb - wa) - u * np.einsum("ij,ij->i", u, wb - wa)[:, None]) / norm[:, None]
+            half = part.length / 2
+            pa, pb, wa, wb = mid - half * u, mid + half * u, vmid - half * du, vmid + half * du
+        a[:, j], b[:, j] = root_p + pa, root_p + pb
+        va[:, j], vb[:, j] = root_v + wa, root_v + wb
+    return PartMotion(a, b, va, vb)
+
+
+def closest_segment_points(p1: F64, q1: F64, p2: F64, q2: F64) -> tuple[F64, F64]:
+    """Parameters s, t in [0, 1] of the closest points p1 + s (q1 - p1) and p2 + t (q2 - p2) of two
+    segments, vectorised over leading axes (broadcasting); a segment may be a point. Ericson,
+    Real-Time Collision Detection, 5.1.9 (parallel segments take s from the clamped projection)."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a = np.einsum("...i,...i->...", d1, d1)
+    e = np.einsum("...i,...i->...", d2, d2)
+    f = np.einsum("...i,...i->...", d2, r)
+    c = np.einsum("...i,...i->...", d1, r)
+    b = np.einsum("...i,...i->...", d1, d2)
+    eps = 1e-15
+    denom = a * e - b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(denom > eps * np.maximum(a * e, eps), np.clip((b * f - c * e) / denom, 0.0, 1.0), 0.0)
+        s = np.where(a > eps, s, 0.0)
+        t = np.where(e > eps, (b * s + f) / np.where(e > eps, e, 1.0), 0.0)
+        # t outside [0, 1]: clamp it and recompute s for the clamped t
+        t_clamped = np.clip(t, 0.0, 1.0)
+        s_re = np.where(a > eps, np.clip((t_clamped * b - c) / np.where(a > eps, a, 1.0), 0.0, 1.0), 0.0)
+    s = np.where((t != t_clamped) | (e <= eps), s_re, s)  # e = 0: segment 2 is a point, t = 0
+    return s, t_clamped
+
+
+class SphereCover:
+    """How the controller sees the parts: its barrier rows are point-to-capsule (a sphere obstacle per
+    row), so a capsule part of protective radius r and length L becomes n = max(2, ceil(L / 2r) + 1)
+    spheres evenly spaced along its segment, of radius sqrt(r^2 + (spacing/2)^2) (at most sqrt(2) r):
+    every point within r of the segment is within that of its nearest centre, so the union contains the
+    capsule (conservative). A sphere part is one sphere of its radius. The count comes from the rest
+    length, so a noisy estimate never changes the number of obstacles."""
+
+    def __init__(self, parts) -> None:
+        fractions, owner, radii = [], [], []
+        for j, (_, part) in enumerate(parts):
+            n = cover_count(part.length if part.shape == "capsule" else 0.0, part.radius)
+            s = np.linspace(0.0, 1.0, n) if n > 1 else np.zeros(1)
+            r = math.hypot(part.radius, part.length / (n - 1) / 2) if n > 1 else part.radius
+            fractions.extend(s)
+            owner.extend([j] * n)
+            radii.extend([r] * n)
+        self.fraction = np.array(fractions)[:, None]  # (M, 1): position along the part's segment
+        self.owner = np.array(owner, dtype=int)  # (M,): the part each sphere belongs to
+        self.radius = np.array(radii)
+        self.size = self.owner.size
+
+    def obstacles(self, a: F64, b: F64, va: F64, vb: F64) -> F64:
+        """Obstacle rows [position, velocity, radius] (..., M, 7) from part segments (..., P, 3)."""
+        w = self.fraction
+        pos = a[..., self.owner, :] + w * (b[..., self.owner, :] - a[..., self.owner, :])
+        vel = va[..., self.owner, :] + w * (vb[..., self.owner, :] - va[..., self.owner, :])
+        rad = np.broadcast_to(self.radius, pos.shape[:-1])[..., None]
+        return np.concatenate([pos, vel, rad], axis=-1)
+
+
+def cover_count(length: float, radius: float) -> int:
+    """How many spheres cover a capsule of this length and radius (1 for a sphere, length 0)."""
+    return 1 if length <= 0.0 else max(2, math.ceil(length / (2 * radius) - 1e-9) + 1)

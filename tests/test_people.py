@@ -1,0 +1,270 @@
+"""People, sensing, model mismatch and contact severity, each against an independent oracle: MuJoCo's
+mj_geomDistance and finite differences for the part-to-link truth, brute-force sampling for the
+segment closest points and the sphere cover, exact constant-velocity motion for latency and
+extrapolation, MuJoCo's own mass bookkeeping for the mismatch, the ISO/TS 15066 formula by hand."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from nscbf import scenario as scn
+from nscbf.errors import ScenarioError
+from nscbf.people import PartMotion, SphereCover, closest_segment_points, part_motion
+from nscbf.plant import Mismatch, PartGeom, Plant
+from nscbf.sensing import joint_noise, tracked
+from nscbf.severity import contact_list, contact_summary, speed_limit
+
+ROOT = Path(__file__).resolve().parents[1]
+URDF = ROOT / "models" / "panda.urdf"
+
+
+def test_closest_segment_points_match_brute_force() -> None:
+    rng = np.random.default_rng(3)
+    grid = np.linspace(0.0, 1.0, 401)
+    for case in range(60):
+        p1, q1, p2, q2 = rng.uniform(-1, 1, (4, 3))
+        if case % 5 == 0:
+            q2 = p2.copy()  # a point (sphere)
+        if case % 7 == 0:
+            q2 = p2 + (q1 - p1) * 0.5  # parallel
+        s, t = closest_segment_points(p1, q1, p2, q2)
+        got = np.linalg.norm(p1 + s * (q1 - p1) - p2 - t * (q2 - p2))
+        pts1 = p1 + grid[:, None] * (q1 - p1)
+        pts2 = p2 + grid[:, None] * (q2 - p2)
+        brute = np.min(np.linalg.norm(pts1[:, None] - pts2[None], axis=-1))
+        assert got <= brute + 1e-12 and got >= brute - 5e-3 * np.linalg.norm(q1 - p1 + q2 - p2) - 1e-12
+
+
+@pytest.fixture(scope="module")
+def capsule_plant() -> Plant:
+    parts = [PartGeom("p/forearm", 0.045, 0.25), PartGeom("p/hand", 0.05), PartGeom("p/torso", 0.15, 0.3)]
+    return Plant(URDF, parts, tip="panda_hand_tcp")
+
+
+def test_truth_against_mj_geom_distance_and_finite_differences(capsule_plant: Plant) -> None:
+    """surface = mj_geomDistance for capsule-capsule and sphere-capsule pairs; closing = d/dt centre by
+    central differences of the state advanced along qvel and the parts' velocities."""
+    plant, m, d = capsule_plant, capsule_plant.model, capsule_plant.data
+    rng = np.random.default_rng(5)
+    fromto = np.zeros(6)
+    lengths = np.array([0.25, 0.0, 0.3])
+    worst_d = worst_v = 0.0
+    for _ in range(40):
+        q = rng.uniform(plant.q_min, plant.q_max)
+        mid = rng.uniform([-0.4, -0.4, 0.1], [0.8, 0.8, 1.0], (3, 3))
+        u = rng.normal(size=(3, 3))
+        u /= np.linalg.norm(u, axis=1)[:, None]
+        a, b = mid - u * lengths[:, None] / 2, mid + u * lengths[:, None] / 2
+        va, vb = rng.uniform(-0.5, 0.5, (2, 3, 3))
+        vb[1] = va[1]  # the sphere moves rigidly
+        qd = rng.uniform(-1, 1, 7)
+
+        def state(eps: float) -> dict:
+            d.qpos[plant.qpos_adr] = q + eps * qd
+            d.qvel[plant.dof_adr] = qd
+            plant.set_parts(a + eps * va, va, b + eps * vb, vb)
+            mujoco.mj_forward(m, d)
+            return plant.truth()
+
+        tr = state(0.0)
+        for j, g in enumerate(plant.part_geoms):
+            for i, lg in enumerate(plant.link_geoms):
+                dist = mujoco.mj_geomDistance(m, d, int(g), int(lg), 10.0, fromto)
+                worst_d = max(worst_d, abs(dist - tr["surface"][j, i]))
+        eps = 1e-6
+        fd = (state(eps)["centre"] - state(-eps)["centre"]) / (2 * eps)
+        # rigid segment motion is exact only to first order for the parts' rotation: a, b move linearly
+        worst_v = max(worst_v, np.abs(fd - tr["closing"]).max())
+    assert worst_d < 1e-6, worst_d
+    assert worst_v < 1e-4, worst_v
+
+
+def test_sphere_cover_contains_the_capsule() -> None:
+    sc_parts = [(None, scn.BodyPart("arm", "capsule", 0.06, 0.05, "lower_arm",
+                                    (scn.PartKey(0.0, (0.0, 0.0, 0.0), (0.25, 0.0, 0.05)),)))]
+    cover = SphereCover(sc_parts)
+    assert cover.size == 4  # ceil(0.255 / 0.12) + 1
+    a, b = np.array([[0.0, 0.0, 0.0]]), np.array([[0.25, 0.0, 0.05]])
+    rows = cover.obstacles(a, b, np.zeros((1, 3)), np.zeros((1, 3)))
+    rng = np.random.default_rng(0)
+    s = rng.uniform(0, 1, 5000)
+    off = rng.normal(size=(5000, 3))
+    off *= (0.06 * rng.uniform(0, 1, 5000) ** (1 / 3) / np.linalg.norm(off, axis=1))[:, None]
+    pts = a + s[:, None] * (b - a) + off  # inside the capsule (radius 0.06)
+    inside = np.linalg.norm(pts[:, None] - rows[None, :, :3], axis=-1) <= rows[None, :, 6] + 1e-12
+    assert inside.any(axis=1).all()
+    assert rows[0, 6] <= 0.06 * math.sqrt(2)
+
+
+TWO = """
+[scenario]
+name = "t"
+duration = 1.0
+seed = 7
+[robot]
+urdf = "{urdf}"
+q0 = [0, -0.5, 0, -2.0, 0, 1.6, 0.8]
+[task]
+waypoints = []
+[head]
+radius = 0.15
+waypoints = [{{ t = 0.0, position = [0.5, 0.5, 0.8] }}, {{ t = 1.0, position = [0.5, 0.3, 0.8] }}]
+[[people]]
+name = "ann"
+body = "operator"
+yaw = 1.5707963267948966
+root = [{{ t = 0.0, position = [0.6, -0.8, 0.55] }}]
+[[people.poses]]
+t = 0.5
+parts.hand_r = {{ position = [0.5, -0.1, -0.2] }}
+[controller]
+max_obstacles = 32
+{extra}
+"""
+
+
+def load(tmp_path: Path, extra: str = "", **subs: str) -> scn.Scenario:
+    text = TWO.format(urdf=URDF, extra=extra)
+    for old, new in subs.items():
+        text = text.replace(old, new)
+    p = tmp_path / "t.toml"
+    p.write_text(text)
+    return scn.load(p)
+
+
+def test_people_format(tmp_path: Path) -> None:
+    sc = load(tmp_path)
+    assert sc.part_names[0] == "operator/head" and len(sc.people) == 2 and len(sc.parts) == 11
+    t = np.array([0.0, 0.25, 0.5, 1.0])
+    pm = part_motion(sc, t)
+    # the legacy head is its root path, minimum-jerk: y = 0.5 - 0.2 s(t), s = 10 t^3 - 15 t^4 + 6 t^5
+    mj = 10 * t**3 - 15 * t**4 + 6 * t**5
+    np.testing.assert_allclose(pm.a[:, 0], np.c_[np.full(4, 0.5), 0.5 - 0.2 * mj, np.full(4, 0.8)], atol=1e-12)
+    # yaw pi/2: person x (forward) is world +y; the posture key frame puts the right hand there at 0.5 s
+    j = sc.part_names.index("ann/hand_r")
+    np.testing.assert_allclose(pm.a[2, j], [0.6 + 0.1, -0.8 + 0.5, 0.55 - 0.2], atol=1e-12)
+    assert np.all(pm.a[:, j] == pm.b[:, j])
+    # capsules keep their rest length whatever the interpolation does
+    k = sc.part_names.index("ann/forearm_r")
+    np.testing.assert_allclose(np.linalg.norm(pm.b[:, k] - pm.a[:, k], axis=1), sc.parts[k][1].length, atol=1e-12)
+
+
+@pytest.mark.parametrize("subs, key", [
+    ({'parts.hand_r = {': 'parts.foot = {'}, "people[0].poses[0].parts.foot"),
+    ({'name = "ann"': 'name = "operator"'}, "people[0].name"),
+    ({'body = "operator"': 'body = "robot"'}, "people[0].body"),
+    ({'parts.hand_r = { position = [0.5, -0.1, -0.2] }':
+      'parts.forearm_r = { from = [0.0, 0.0, 0.0], to = [0.5, 0.0, 0.0] }'}, "people[0].poses[0].parts.forearm_r"),
+])
+def test_people_errors_name_the_key(tmp_path: Path, subs: dict, key: str) -> None:
+    with pytest.raises(ScenarioError, match=key.replace("[", r"\[").replace("]", r"\]")):
+        load(tmp_path, **subs)
+
+
+def test_at_most_four_people(tmp_path: Path) -> None:
+    more = "".join(f'[[people]]\nname = "p{i}"\nbody = "operator"\nroot = [{{ t = 0.0, position = [1.5, {i}, 0.5] }}]\n'
+                   for i in range(3))
+    text = TWO.format(urdf=URDF, extra="").replace("[controller]", more + "[controller]")
+    (tmp_path / "t.toml").write_text(text)
+    with pytest.raises(ScenarioError, match="at most 4 people"):
+        scn.load(tmp_path / "t.toml")
+
+
+def constant_velocity(n: int, dt: float, v: np.ndarray) -> PartMotion:
+    t = np.arange(n) * dt
+    a = np.array([0.3, 0.1, 0.5]) + t[:, None, None] * v
+    va = np.broadcast_to(v, a.shape).copy()
+    return PartMotion(a, a + [0.1, 0, 0], va, va.copy())
+
+
+def test_latency_rate_hold_and_extrapolate() -> None:
+    dt, n = 0.001, 600
+    v = np.array([[0.2, -0.1, 0.05]])
+    truth = constant_velocity(n, dt, v)
+    hold = scn.SensorSpec(rate_hz=30.0, latency_s=0.05)
+    est, age = tracked(hold, truth, ["p"], dt, seed=1)
+    k = np.arange(n)
+    # the estimate is the truth at the capture tick: age ticks ago
+    lag = np.round(age[:, 0] / dt).astype(int)  # (capture 0 stands in until the first capture arrives)
+    np.testing.assert_allclose(est.a[:, 0], truth.a[k - lag, 0], atol=1e-12)
+    later = k >= 50
+    assert age[later].min() >= 0.05 - 1e-9 and age[later].max() <= 0.05 + 1 / 30 + dt
+    # extrapolation with the (exact) velocity recovers the constant-velocity truth once data arrived
+    ext, _ = tracked(scn.SensorSpec(rate_hz=30.0, latency_s=0.05, prediction="extrapolate"), truth, ["p"], dt, 1)
+    np.testing.assert_allclose(ext.a[:, 0], truth.a[:, 0], atol=1e-12)
+
+
+def test_noise_and_dropouts_are_seeded() -> None:
+    dt, n = 0.001, 3000
+    truth = constant_velocity(n, dt, np.array([[0.0, 0.0, 0.0]]))
+    spec = scn.SensorSpec(rate_hz=30.0, position_noise_m=0.02, dropout_probability=0.2, dropout_updates=3)
+    e1, age1 = tracked(spec, truth, ["p"], dt, seed=4)
+    e2, _ = tracked(spec, truth, ["p"], dt, seed=4)
+    e3, _ = tracked(spec, truth, ["p"], dt, seed=5)
+    np.testing.assert_array_equal(e1.a, e2.a)
+    assert not np.array_equal(e1.a, e3.a)
+    err = (e1.a - truth.a)[::33, 0]
+    assert 0.01 < err.std() < 0.03  # per-axis std 2 cm
+    # bursts of 3 lost updates: the estimate is sometimes >= 3 updates old, never without one
+    assert age1.max() >= 3 / 30 and np.isfinite(e1.a).all()
+    q_noise = joint_noise(scn.SensorSpec(joint_position_noise_rad=1e-3), 2000, seed=4)
+    assert q_noise is not None and 0.8e-3 < q_noise[0].std() < 1.2e-3 and not q_noise[1].any()
+
+
+def test_mismatch_is_in_the_plant_only() -> None:
+    nominal = Plant(URDF, 0.1, tip="panda_hand_tcp")
+    heavy = Plant(URDF, 0.1, tip="panda_hand_tcp", mismatch=Mismatch(
+        payload_mass_kg=1.5, payload_com=(0.0, 0.0, 0.1), link_mass_scale=(1.1,) * 7,
+        joint_friction_nm=(0.5,) * 7, armature=(0.1,) * 7))
+    m0, m1 = nominal.model, heavy.model
+    assert m1.body("payload").mass[0] == pytest.approx(1.5)
+    for i in range(1, 8):
+        assert m1.body(f"panda_link{i}").mass[0] == pytest.approx(1.1 * m0.body(f"panda_link{i}").mass[0])
+    assert np.allclose(m1.dof_frictionloss[heavy.dof_adr], 0.5) and np.allclose(m1.dof_armature[heavy.dof_adr], 0.1)
+    assert heavy.moving_mass() == pytest.approx(nominal.moving_mass() + 0.1 * sum(
+        m0.body(f"panda_link{i}").mass[0] for i in range(1, 8)))
+    # a payload alone adds exactly J_c^T m g to the gravity torque, J_c at its centre of mass
+    loaded = Plant(URDF, 0.1, tip="panda_hand_tcp", mismatch=Mismatch(payload_mass_kg=1.5, payload_com=(0.02, 0.0, 0.1)))
+    q = np.array([0.0, -0.5, 0.0, -2.0, 0.0, 1.6, 0.8])
+    for p in (nominal, loaded):
+        p.reset(q, [3.0, 3.0, 3.0])
+    m2, d2 = loaded.model, loaded.data
+    body = m2.body("payload").id
+    jac = np.zeros((3, m2.nv))
+    mujoco.mj_jac(m2, d2, jac, None, d2.xipos[body], body)
+    tcp = d2.xpos[m2.body("panda_link8").id] + d2.xmat[m2.body("panda_link8").id].reshape(3, 3) @ [0.02, 0.0, 0.1]
+    np.testing.assert_allclose(d2.xipos[body], tcp, atol=1e-12)
+    extra = jac[:, loaded.dof_adr].T @ (1.5 * -m2.opt.gravity)
+    np.testing.assert_allclose(d2.qfrc_bias[loaded.dof_adr] - nominal.data.qfrc_bias[nominal.dof_adr], extra, atol=1e-9)
+
+
+def test_iso_limits_and_contact_events() -> None:
+    # hand: 2 x 140 N / sqrt(mu k), mu = 1 / (1/0.6 + 1/m_R), m_R = 18/2 + 1
+    mu = 1 / (1 / 0.6 + 1 / 10.0)
+    assert speed_limit("hand", 18.0, 1.0) == pytest.approx(280 / math.sqrt(mu * 75e3))
+    assert speed_limit("skull", 18.0) is None
+    n, dt = 10, 0.001
+    pairs = np.zeros((n, 2, 1), dtype=int)
+    pairs[3:6, 0, 0] = 1  # the hand touches link 0 from tick 3 to 5
+    pairs[8:, 1, 0] = 1  # the head from tick 8
+    rel = np.full((n, 2, 1), 0.3)
+    rel[2, 0, 0] = 0.9  # impact speed on the tick before contact
+    series = {"t": np.arange(n) * dt, "contact_pairs": pairs, "rel_speed": rel, "closing": -rel}
+    events = contact_list(series, ["a/hand", "a/head"], ["hand", "skull"], ["panda_link1"], dt, 18.0)
+    assert [(e["part"], e["t_start"], e["t_end"]) for e in events] == [("a/hand", 0.003, 0.006), ("a/head", 0.008, 0.01)]
+    assert events[0]["speed_m_s"] == pytest.approx(0.9)
+    summary = contact_summary(events)
+    assert summary["contacts_forbidden"] == 1
+    assert summary["contact_speed_ratio_max"] == pytest.approx(0.9 / speed_limit("hand", 18.0))
+
+
+def test_docs_table_is_the_code_s() -> None:
+    from nscbf.severity import limits_table
+
+    mass = Plant(URDF, 0.1, tip="panda_hand_tcp").moving_mass()
+    assert limits_table(mass) in (ROOT / "docs" / "people.md").read_text()
