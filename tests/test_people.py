@@ -268,3 +268,33 @@ def test_docs_table_is_the_code_s() -> None:
 
     mass = Plant(URDF, 0.1, tip="panda_hand_tcp").moving_mass()
     assert limits_table(mass) in (ROOT / "docs" / "people.md").read_text()
+
+
+def test_families_steer_a_persons_part_and_draw_faults() -> None:
+    """[generate.head] with person/part moves the root so that the part's rest centre follows the
+    generated path; [params] draw sensor and plant faults."""
+    from nscbf.campaign import family as fam
+
+    f = fam.load(ROOT / "scenarios" / "families" / "operator_faults.toml")
+    smp = fam.sample(f, 2)
+    sc = smp.scenario
+    assert 0.0 <= sc.sensor.latency_s <= 0.1 and sc.sensor.latency_s == smp.params["sensor.latency_s"]
+    assert sc.plant.payload_mass_kg == smp.params["plant.payload_mass_kg"]
+    j = sc.part_names.index("op/hand_r")
+    t = np.array([w.t for w in sc.people[0].root])
+    pm = part_motion(sc, t)
+    # at its lean point the hand is D_s - lean_depth from the target link's segment (robot at q0), as the
+    # generator promises for the head: the root was shifted by exactly the hand's rest offset
+    from nscbf.runner import make_plant
+
+    plant = make_plant(sc, scn.load_model(sc))
+    link = plant.link_names.index(smp.params["head.a[0].link"])
+    d = []
+    for k in range(t.size):
+        plant.reset(np.asarray(sc.robot.q0), pm.a[k], None, pm.b[k])
+        d.append(plant.truth()["centre"][j, link])
+    d_s = plant.link_radius[link] + sc.parts[j][1].radius
+    assert min(d) == pytest.approx(d_s - smp.params["head.a[0].lean_depth"], abs=1e-6)
+    with pytest.raises(ScenarioError, match=r"generate\.head\.part"):
+        fam.loads((ROOT / "scenarios" / "families" / "operator_faults.toml").read_text().replace(
+            'part = "hand_r"', 'part = "foot"'), ROOT / "scenarios" / "families" / "operator_faults.toml")

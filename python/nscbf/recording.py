@@ -60,7 +60,7 @@ SERIES: dict[str, tuple[str, str]] = {
     "h": ("/truth", "links.h"),
     "truth_h_min": ("/truth", "h_min"),
     "contacts": ("/truth", "contacts"),
-    "safety_distance_t": ("/truth", "safety_distance"),
+    "safety_distance_t": ("/truth", "links.safety_distance"),
     "ctrl_h_min": ("/safety", "h_min"),
     "qp_active": ("/safety", "qp_active"),
     "qp_infeasible": ("/safety", "infeasible"),

@@ -269,6 +269,15 @@ def episode_parts(sc: scn.Scenario, variant: str) -> tuple[Any, Any, Plant]:
     return model, controller, make_plant(sc, model)
 
 
+def people_seen(sc: scn.Scenario, t_grid: np.ndarray) -> tuple[PartMotion, PartMotion, np.ndarray, np.ndarray]:
+    """The parts' true motion on the tick grid, the tracker's estimate of it and its age (N, P), and the
+    controller's obstacle rows (N, M, 7): the sphere cover of the estimate."""
+    truth = part_motion(sc, t_grid)
+    estimate, age = tracked(sc.sensor, truth, sc.part_names, sc.dt, sc.seed)
+    rows = SphereCover(sc.parts).obstacles(estimate.a, estimate.b, estimate.va, estimate.vb)
+    return truth, estimate, age, rows
+
+
 def metadata(sc: scn.Scenario, variant: str, links: list[str], controller: Any, model: Any,
              safety_distance: np.ndarray) -> dict[str, dict[str, str]]:
     """MCAP metadata: the scenario (full text), versions, and every parameter the metrics need, so that a
@@ -313,10 +322,7 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
     n = sc.steps
     t_grid = np.arange(n) * sc.dt
     ref = task_trajectory(sc, model).sample(t_grid)
-    truth_motion = part_motion(sc, t_grid)
-    estimate, estimate_age = tracked(sc.sensor, truth_motion, parts, sc.dt, sc.seed)
-    cover = SphereCover(sc.parts)
-    obstacle_rows = cover.obstacles(estimate.a, estimate.b, estimate.va, estimate.vb)  # (n, M, 7)
+    truth_motion, estimate, estimate_age, obstacle_rows = people_seen(sc, t_grid)
     encoder_noise = joint_noise(sc.sensor, n, sc.seed)
     series = _allocate(n, len(parts), len(links))
     series["t"][:] = t_grid
