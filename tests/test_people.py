@@ -298,3 +298,31 @@ def test_families_steer_a_persons_part_and_draw_faults() -> None:
     with pytest.raises(ScenarioError, match=r"generate\.head\.part"):
         fam.loads((ROOT / "scenarios" / "families" / "operator_faults.toml").read_text().replace(
             'part = "hand_r"', 'part = "foot"'), ROOT / "scenarios" / "families" / "operator_faults.toml")
+
+
+def test_two_person_recording_names_parts(tmp_path: Path) -> None:
+    """A 50 ms two_operators episode: /truth names each link's part with its D_s, /people has all 20
+    parts' truth and estimate, and h_min recomputed from the recording equals the metrics file's."""
+    import dataclasses
+
+    from nscbf.metrics import compute_metrics
+    from nscbf.recording import metrics_params, read_recording, series_for_metrics
+    from nscbf.runner import run_episode
+
+    sc = dataclasses.replace(scn.load(ROOT / "scenarios" / "two_operators.toml"), duration=0.05)
+    res = run_episode(sc, "ns_qp", tmp_path, progress=False)
+    assert res.error is None
+    rec = read_recording(res.mcap_path)
+    truth = rec["/truth"]
+    assert set(truth["links.part"].ravel()) <= set(sc.part_names)
+    radius = {name: part.radius for name, (_, part) in zip(sc.part_names, sc.parts)}
+    link_r = np.array([c["radius"] for c in scn.load_model(sc).capsules()])
+    expected = np.vectorize(radius.get)(truth["links.part"]) + link_r[None, :]
+    np.testing.assert_allclose(truth["links.safety_distance"], expected, atol=1e-12)
+    people = rec["/people"]["parts"]  # 100 Hz: 5 messages in 50 ms
+    assert len(people) == 5 and "/scene" in rec.topics
+    assert [p["name"] for p in people[0]] == sc.part_names
+    assert all(p["estimate_error_m"] == 0.0 for p in people[-1])  # no [sensor]: the estimate is the truth
+    again = compute_metrics(series_for_metrics(rec), **metrics_params(rec))
+    assert again["h_min"] == pytest.approx(res.metrics["h_min"], abs=1e-6)
+    assert again["h_min_part"] == "closest part per link"
