@@ -38,7 +38,7 @@ check: setup
 
 # Controller traces for the Rust tick timer (crates/nscbf-control/benches/tick_trace.rs), rewritten every
 # time: the timer checks that its replay commands the recorded torque, which only holds for this build.
-TRACE_SCENARIOS := join_boxes stress_fast_head
+TRACE_SCENARIOS := join_boxes stress_fast_head two_operators
 traces: setup
 	@mkdir -p target/traces
 	for s in $(TRACE_SCENARIOS); do $(PY) -m nscbf.trace scenarios/$$s.toml target/traces/$$s.trace || exit 1; done
@@ -47,7 +47,6 @@ traces: setup
 bench: setup traces
 	cargo bench --workspace --locked
 	$(PY) -m nscbf.bench
-	$(PY) -m nscbf.bench scenarios/two_operators.toml   # 2 people x 10 parts: the tick cost with 44 obstacle rows
 
 # The long fuzz run (the short one is part of `make test`): proptest targets (URDF loading, the control
 # tick) with PROPTEST_CASES cases per property, then the hypothesis tests with the "fuzz" profile
