@@ -326,3 +326,12 @@ def test_two_person_recording_names_parts(tmp_path: Path) -> None:
     again = compute_metrics(series_for_metrics(rec), **metrics_params(rec))
     assert again["h_min"] == pytest.approx(res.metrics["h_min"], abs=1e-6)
     assert again["h_min_part"] == "closest part per link"
+
+
+def test_campaign_rate_gates_contact_severity() -> None:
+    from nscbf.campaign.stats import RATES
+
+    beyond = RATES["contact_beyond_iso"][1]
+    assert beyond({"contact_speed_ratio_max": 1.2, "contacts_forbidden": 0})
+    assert beyond({"contact_speed_ratio_max": 0.3, "contacts_forbidden": 1})
+    assert not beyond({"contact_speed_ratio_max": 0.9, "contacts_forbidden": 0})

@@ -26,7 +26,10 @@ def _unrestored(m: Mapping[str, Any]) -> bool:
 RATES: dict[str, tuple[str, Callable[[Mapping[str, Any]], bool]]] = {
     "h_min_negative": ("true h_min < 0 (inside the protective distance at the braking limit)",
                        lambda m: m["h_min"] < 0),
-    "contact": ("a head-robot contact in MuJoCo", lambda m: m["contacts"] > 0),
+    "contact": ("a body part-robot contact in MuJoCo", lambda m: m["contacts"] > 0),
+    # rows of campaigns run before contact severity existed lack the keys: they count as not beyond
+    "contact_beyond_iso": ("a contact faster than its body region's ISO/TS 15066 limit, or any head contact",
+                           lambda m: (m.get("contact_speed_ratio_max") or 0) > 1 or (m.get("contacts_forbidden") or 0) > 0),
     "joint_speed_violation": ("a joint faster than its limit qd_max",
                               lambda m: m["qd_limit_ratio_max"] > INVARIANT_LIMITS["qd_limit_ratio_max"]),
     "tip_speed_violation": ("tip speed > 1.7 m/s", lambda m: m["tip_speed_max_m_s"] > INVARIANT_LIMITS["tip_speed_max_m_s"]),
