@@ -21,8 +21,9 @@ EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 DESCRIPTION = """\
 nscbf: a MuJoCo-in-the-loop testbed for null-space compliance variation with safety control barrier
 functions (SCBF) on a 7-DoF Franka Panda. A scenario file (TOML) scripts the robot's Cartesian task
-and the operator's head; the Rust controller runs at 1 kHz against the MuJoCo plant and every episode
-is recorded to MCAP (open it in Foxglove) with ground-truth metrics in JSON."""
+and the people beside it (a head, or whole bodies of spheres and capsules, seen through a simulated
+tracker); the Rust controller runs at 1 kHz against the MuJoCo plant and every episode is recorded to
+MCAP (open it in Foxglove) with ground-truth metrics in JSON."""
 
 EPILOG = """\
 exit codes: 0 success, 1 an episode failed or `check` found a metric out of bounds, 2 bad input
