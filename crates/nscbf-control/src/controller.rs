@@ -11,14 +11,11 @@ use crate::impedance::{decoupling_torque, nullspace_torque, pose_error, task_tor
 use crate::limits::TorqueLimiter;
 use crate::nullspace::{null_space, NullSpace, NullSpaceTracker};
 use crate::q_desired::{solve_q_desired, QDesiredSolution};
-use crate::safety::{BarrierInput, SafetyInput};
+use crate::safety::{BarrierInput, SafetyInput, SafetyLayer};
 use crate::settings::{ControllerSettings, QDesiredSettings, Variant};
 use crate::telemetry::{NominalTelemetry, Telemetry};
 
-/// The safety layer's types, under one name used by settings.rs and telemetry.rs.
-pub(crate) use crate::safety as safety_api;
-
-use safety_api::SafetyLayer;
+pub use crate::safety::Obstacle;
 
 /// The Cartesian reference xi_D(t) of the end effector (tip frame), world frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -48,17 +45,6 @@ impl TaskReference {
     pub fn pose(&self) -> Isometry3<f64> {
         Isometry3::from_parts(Translation3::from(self.position), self.orientation)
     }
-}
-
-/// An obstacle point (the operator's head) as the controller sees it.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Obstacle {
-    /// Centre (m, world).
-    pub position: Vector3<f64>,
-    /// Velocity (m/s, world).
-    pub velocity: Vector3<f64>,
-    /// Radius r_o (m), >= 0.
-    pub radius: f64,
 }
 
 /// One tick's measurements and reference.
@@ -171,6 +157,9 @@ impl Controller {
         let sol = solve_q_desired(&self.model, &mut self.solver_data, &target, &self.q_d, settings.q_desired());
         let dq = sol.q - q;
         let z_dq = ns.z.dot(&dq);
+        // The spring acts on the saturated displacement (nullspace_velocity_limit); so does the QP's dk_n.
+        let saturation = settings.nullspace_spring_saturation();
+        let spring = z_dq.clamp(-saturation, saturation);
 
         let error = pose_error(&target, &data.tip_pose);
         let twist = data.jacobian * qd;
@@ -190,7 +179,7 @@ impl Controller {
         }
         let (k_n, d_n) = (settings.nullspace_stiffness(), settings.nullspace_damping());
         let with_ns = settings.variant() != Variant::NoNs;
-        let tau_ns = if with_ns { nullspace_torque(&ns.n_t, z_dq, v_n, k_n, d_n) } else { Vec7::zeros() };
+        let tau_ns = if with_ns { nullspace_torque(&ns.n_t, spring, v_n, k_n, d_n) } else { Vec7::zeros() };
         let u_nominal = tau_task + tau_ns;
 
         let apply_qp = settings.variant() == Variant::NsQp;
@@ -201,7 +190,7 @@ impl Controller {
                 qd,
                 mass_inv: &mass_inv,
                 n_t: &ns.n_t,
-                z_dq,
+                z_dq: spring,
                 v_n,
                 u_nominal: &u_nominal,
                 obstacles: input.obstacles,
@@ -219,12 +208,13 @@ impl Controller {
         // The variation only exists for ns_qp; for the other variants the layer only observes.
         let [dk_n, dd_n] = if apply_qp { decision.z } else { [0.0, 0.0] };
         finite_computed("safety variation z", &[dk_n, dd_n], t)?;
-        let tau_qp = nullspace_torque(&ns.n_t, z_dq, v_n, dk_n, dd_n);
+        let tau_qp = nullspace_torque(&ns.n_t, spring, v_n, dk_n, dd_n);
 
         let limited = self.limiter.apply(&(u_nominal + tau_qp + data.gravity));
         finite_computed("commanded torque", limited.tau.as_slice(), t)?;
 
         // Commit the tick.
+        self.safety.commit();
         self.tracker.commit(&ns);
         self.q_d = sol.q;
         self.limiter.commit(&limited.tau);
@@ -243,6 +233,7 @@ impl Controller {
         n.task_error_norm_rad = error.fixed_rows::<3>(3).norm();
         n.z = ns.z.into();
         n.z_dq = z_dq;
+        n.spring_saturated = z_dq.abs() > saturation;
         n.v_n = v_n;
         n.m_n = ns.m_n;
         n.manipulability = ns.manipulability;
@@ -277,8 +268,7 @@ impl Controller {
             return Err(ControlError::TooManyObstacles { given: input.obstacles.len(), max });
         }
         for (i, o) in input.obstacles.iter().enumerate() {
-            let ok = o.position.iter().chain(o.velocity.iter()).all(|x| x.is_finite());
-            if !(ok && o.radius.is_finite() && o.radius >= 0.0) {
+            if !o.is_valid() {
                 return Err(ControlError::Input {
                     what: "obstacles",
                     reason: format!("obstacle {i} must have finite position and velocity and a finite radius >= 0, got {o:?}"),

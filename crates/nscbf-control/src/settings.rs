@@ -7,7 +7,7 @@ use std::str::FromStr;
 
 use serde::{Deserialize, Serialize};
 
-use crate::controller::safety_api::SafetySettings;
+use crate::safety::SafetySettings;
 use crate::error::SettingsError;
 
 /// Which controller runs (paper Sec. V, Fig. 4).
@@ -83,6 +83,7 @@ pub struct ControllerSettings {
     cartesian_damping: [f64; 6],
     nullspace_stiffness: f64,
     nullspace_damping: f64,
+    nullspace_velocity_limit: f64,
     q_desired: QDesiredSettings,
     torque_limit_scale: f64,
     torque_rate_limit: f64,
@@ -127,6 +128,7 @@ impl Default for ControllerSettings {
             cartesian_damping: [100.0, 100.0, 100.0, 6.0, 6.0, 6.0],
             nullspace_stiffness: 10.0,
             nullspace_damping: 3.5,
+            nullspace_velocity_limit: 0.5,
             q_desired: QDesiredSettings::default(),
             torque_limit_scale: 1.0,
             torque_rate_limit: 1000.0,
@@ -184,6 +186,12 @@ impl ControllerSettings {
                 return Err(SettingsError::new(key, format!("must be <= {MAX_GAIN:e}, got {x:?}")));
             }
         }
+        if !(self.nullspace_velocity_limit > 0.0) {
+            return Err(SettingsError::new(
+                "nullspace_velocity_limit",
+                format!("must be > 0 (infinity switches the saturation off), got {}", self.nullspace_velocity_limit),
+            ));
+        }
         let qd = &self.q_desired;
         if !(1..=1000).contains(&qd.max_iterations) {
             return Err(SettingsError::new("q_desired.max_iterations", format!("must be in 1..=1000, got {}", qd.max_iterations)));
@@ -232,6 +240,16 @@ impl ControllerSettings {
     /// Nominal null-space damping d_n of (15), Nms/rad, acting on v_N (with |Z| = 1).
     pub fn nullspace_damping(&self) -> f64 {
         self.nullspace_damping
+    }
+    /// Null-space velocity the nominal spring may drive against the nominal damper (rad/s): the spring's
+    /// displacement Z dq is saturated at `nullspace_velocity_limit * d_n / k_n`, so its force never exceeds
+    /// d_n times this limit (infinity: the paper's linear spring).
+    pub fn nullspace_velocity_limit(&self) -> f64 {
+        self.nullspace_velocity_limit
+    }
+    /// The saturation of the spring's displacement (rad): |Z dq| beyond it pulls no harder.
+    pub fn nullspace_spring_saturation(&self) -> f64 {
+        self.nullspace_velocity_limit * self.nullspace_damping / self.nullspace_stiffness
     }
     /// The q_D solver's settings.
     pub fn q_desired(&self) -> &QDesiredSettings {
@@ -306,6 +324,13 @@ impl ControllerSettingsBuilder {
     /// (|Z| = 1) on more than 99 % of uniformly random configurations.
     pub fn nullspace_damping(mut self, d_n: f64) -> Self {
         self.inner.nullspace_damping = d_n;
+        self
+    }
+    /// Default 0.5 rad/s: a self-motion from a far start posture settles at this null-space speed (each
+    /// joint's share |Z_i| v_N <= v_N, |Z| = 1), well inside the Panda's 2.175-2.61 rad/s, leaving the rest
+    /// to the task. Without it k_n = 10 at |Z dq| = 1.6 rad drives v_N to several rad/s.
+    pub fn nullspace_velocity_limit(mut self, v: f64) -> Self {
+        self.inner.nullspace_velocity_limit = v;
         self
     }
     /// Default 10.

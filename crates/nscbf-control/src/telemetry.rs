@@ -3,7 +3,7 @@
 
 use serde::Serialize;
 
-use crate::controller::safety_api::SafetyTelemetry;
+use crate::safety::SafetyTelemetry;
 
 /// The nominal controller's signals of the last tick (SI units; arrays are per joint unless stated).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
@@ -30,6 +30,9 @@ pub struct NominalTelemetry {
     pub z: [f64; 7],
     /// Z (q_D - q) (rad).
     pub z_dq: f64,
+    /// |Z dq| beyond the spring's saturation (nullspace_velocity_limit d_n / k_n): the spring pulls with
+    /// its saturated force.
+    pub spring_saturated: bool,
     /// v_N = N qd (rad/s).
     pub v_n: f64,
     /// M_N = Z M Z^T (kg m^2).
@@ -104,6 +107,7 @@ pub const NOMINAL_TELEMETRY_SCHEMA: &str = r##"{
     "task_error_norm_rad": {"type": "number", "description": "|log(R_D R^T)| (rad)"},
     "z": {"$ref": "#/$defs/joint", "description": "unit null-space vector Z of the tip Jacobian"},
     "z_dq": {"type": "number", "description": "Z (q_D - q) (rad)"},
+    "spring_saturated": {"type": "boolean", "description": "|Z dq| beyond the null-space spring's saturation"},
     "v_n": {"type": "number", "description": "null-space velocity N qd (rad/s)"},
     "m_n": {"type": "number", "description": "null-space inertia Z M Z^T (kg m^2)"},
     "manipulability": {"type": "number", "description": "sqrt(det(J J^T))"},
@@ -123,7 +127,7 @@ pub const NOMINAL_TELEMETRY_SCHEMA: &str = r##"{
     "rank_deficient": {"type": "boolean", "description": "J lost rank; Z kept from the previous tick"}
   },
   "required": ["t", "tau", "tau_task", "tau_ns", "tau_qp", "tau_gravity", "task_error", "task_error_norm_m",
-    "task_error_norm_rad", "z", "z_dq", "v_n", "m_n", "manipulability", "k_n", "d_n", "k_n_applied",
+    "task_error_norm_rad", "z", "z_dq", "spring_saturated", "v_n", "m_n", "manipulability", "k_n", "d_n", "k_n_applied",
     "d_n_applied", "q_d", "q_mid_dist", "q_d_residual", "q_d_stationarity", "q_d_iterations", "q_d_converged",
     "q_d_outside_limits", "torque_saturated", "rate_limited", "rank_deficient"],
   "additionalProperties": false

@@ -47,7 +47,7 @@ struct Loop {
 }
 
 impl Loop {
-    /// Runs `ticks` closed-loop ticks; returns (heap allocations during them, ticks with a Clarabel solve).
+    /// Runs `ticks` closed-loop ticks; returns (heap allocations during them, Clarabel solves).
     fn run(&mut self, ticks: usize) -> (usize, usize) {
         let dt = 1e-3;
         let mut solved = 0;
@@ -56,9 +56,7 @@ impl Loop {
             let input =
                 ControlInput { t: k as f64 * dt, q: self.q, qd: self.qd, reference: self.reference, obstacles: &self.head };
             let tau = *self.controller.step(&input).expect("finite tick");
-            if self.controller.telemetry().safety.iterations > 0 {
-                solved += 1;
-            }
+            solved += self.controller.telemetry().safety.solves as usize;
             // Semi-implicit Euler on the model's own dynamics: M qdd = tau - C qd - G.
             self.model.update(&mut self.data, &self.q, &self.qd);
             let rhs = tau - self.data.coriolis * self.qd - self.data.gravity;
@@ -110,6 +108,7 @@ fn step_allocates_nothing_of_its_own() {
     let per_solve = clarabel_allocations_per_solve(9);
     assert!(per_solve <= 2, "Clarabel itself allocates {per_solve} times per solve");
     assert_eq!(allocations, solved * per_solve, "{allocations} allocations in 1000 ticks, {solved} Clarabel solves");
+    eprintln!("no_alloc: {solved} Clarabel solves in 1000 ticks with the head beside the elbow");
 
     // Head far away: every barrier row holds at z = 0, no solve, and the tick allocates nothing at all.
     lp.head[0].position = elbow + Vector3::new(0.0, 3.0, 0.0);

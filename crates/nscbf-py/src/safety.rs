@@ -189,7 +189,9 @@ fn solve_qp_instance<'py>(
         let mut qp = TwoVarQp::new(a.len(), beta, None, &QpSolverSettings::default()).map_err(value_error)?;
         let qrows: Vec<QpRow> = a.iter().zip(&bv).map(|(a, b)| QpRow { a: *a, b: *b, slack: 0.0 }).collect();
         let sol = qp.solve(&qrows, [lo[0], lo[1]], [hi[0], hi[1]]);
-        Ok((nscbf_control::safety::qp::status_name(sol.status).to_string(), sol.z))
+        // Clarabel's status; an instance z = 0 solves (no Clarabel call) reports "Solved" too.
+        let status = if sol.trivial { nscbf_control::safety::QpStatus::Solved } else { nscbf_control::safety::QpStatus::of(&sol) };
+        Ok((format!("{status:?}"), sol.z))
     })
 }
 

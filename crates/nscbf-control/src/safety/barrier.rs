@@ -7,6 +7,7 @@ use nscbf_model::{Mat3x7, Vec7};
 
 use super::capsule::{ClosestPoint, WorldSegment};
 use super::settings::{ObstacleMotion, SafetySettings};
+use super::Obstacle;
 
 /// The per-tick quantities every row shares.
 pub struct RowContext<'a> {
@@ -18,23 +19,12 @@ pub struct RowContext<'a> {
     pub minv_c_qd: &'a Vec7,
     /// N^T as a column.
     pub n_t: &'a Vec7,
-    /// Z dq (scalar, r = 1).
+    /// The null-space spring's displacement as the controller applies it: Z dq, saturated (scalar, r = 1).
     pub z_dq: f64,
     /// v_N.
     pub v_n: f64,
     /// k^d, the nominal input (gravity excluded).
     pub u_nominal: &'a Vec7,
-}
-
-/// An obstacle point as the barrier sees it.
-#[derive(Debug, Clone, Copy)]
-pub struct ObstaclePoint {
-    /// rho_o (world, m).
-    pub position: Vector3<f64>,
-    /// d rho_o / dt (world, m/s).
-    pub velocity: Vector3<f64>,
-    /// r_o (m).
-    pub radius: f64,
 }
 
 /// Everything about one barrier row at the last tick (recorded, and returned to Python).
@@ -97,7 +87,7 @@ pub fn barrier_row(
     jac: &Mat3x7,
     jdot_qd: &Vector3<f64>,
     capsule_radius: f64,
-    obstacle: &ObstaclePoint,
+    obstacle: &Obstacle,
 ) -> BarrierRow {
     let a_br = settings.a_br;
     let d = cp.d;

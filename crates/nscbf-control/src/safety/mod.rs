@@ -19,18 +19,35 @@ mod tests;
 use nalgebra::Vector3;
 use nscbf_model::{Mat3x7, Mat6x7, Mat7, RobotData, RobotModel, Vec7};
 
-use crate::controller::Obstacle;
 use crate::error::ControlError;
 
 pub use alpha::PANDA_K_C;
 pub use barrier::BarrierRow;
-pub use qp::{QpRow, QpSolution, QpSolverSettings, TieredQp, TwoVarQp};
+pub use qp::{QpRow, QpSolution, QpSolverSettings, QpStatus, TieredQp, TwoVarQp};
 pub use settings::{InfeasiblePolicy, ObstacleMotion, SafetySettings, TankSettings};
-pub use telemetry::{PerCapsule, SafetyTelemetry, MAX_CAPSULES, SAFETY_TELEMETRY_SCHEMA};
+pub use telemetry::{Fallback, PerCapsule, SafetyTelemetry, MAX_CAPSULES, SAFETY_TELEMETRY_SCHEMA};
 
-use barrier::{barrier_row, ObstaclePoint, RowContext};
+use barrier::{barrier_row, RowContext};
 use capsule::{point_kinematics, ClosestPoint, WorldSegment};
 use tank::TankTick;
+
+/// An obstacle point (the operator's head) as the controller sees it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Obstacle {
+    /// Centre (m, world).
+    pub position: Vector3<f64>,
+    /// Velocity (m/s, world).
+    pub velocity: Vector3<f64>,
+    /// Radius r_o (m), >= 0.
+    pub radius: f64,
+}
+
+impl Obstacle {
+    /// Finite position, velocity and radius, radius >= 0.
+    pub fn is_valid(&self) -> bool {
+        self.position.iter().chain(self.velocity.iter()).all(|x| x.is_finite()) && self.radius.is_finite() && self.radius >= 0.0
+    }
+}
 
 /// Everything the safety layer needs from the nominal controller at one tick.
 pub struct SafetyInput<'a> {
@@ -98,6 +115,67 @@ struct CapsuleSpec {
 /// Tolerance of "row active at z": a'z >= b - ACTIVE_TOL |a|.
 const ACTIVE_TOL: f64 = 1e-6;
 
+/// What the layer carries from one tick to the next. `filter` proposes it, `commit` keeps it: a tick the
+/// controller rejects (a non-finite torque) leaves the layer as it was.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct LayerState {
+    /// Tank energy T (J).
+    tank: f64,
+    /// z applied at the last tick.
+    z: [f64; 2],
+    /// k_n + dk_n and d_n + dd_n applied at the last tick (None right after reset).
+    applied: Option<(f64, f64)>,
+    infeasible_ticks: u64,
+    fallback_ticks: u64,
+}
+
+impl LayerState {
+    fn initial(settings: &SafetySettings) -> Self {
+        Self { tank: settings.tank.initial, z: [0.0; 2], applied: None, infeasible_ticks: 0, fallback_ticks: 0 }
+    }
+}
+
+/// The bounds stage's result: the box on z this tick and the tank's terms.
+#[derive(Debug, Clone, Copy)]
+struct Bounds {
+    /// Positivity (44), the upper bounds and the damper's discrete-time stability.
+    lo_static: [f64; 2],
+    hi_static: [f64; 2],
+    /// The static box intersected with the per-tick rate bounds around last tick's z.
+    lo: [f64; 2],
+    hi: [f64; 2],
+    /// Last tick's z and the largest per-tick change of each component.
+    prev: [f64; 2],
+    step: [f64; 2],
+    alpha: f64,
+    tank: TankTick,
+}
+
+/// The rows stage's counts (the rows themselves are in `qp_rows`).
+#[derive(Debug, Clone, Copy, Default)]
+struct RowCounts {
+    relaxed: usize,
+    unsatisfiable: usize,
+    demanding: usize,
+    speed: usize,
+}
+
+/// What the solve-or-fall-back stage found.
+#[derive(Debug, Clone, Copy)]
+struct Outcome {
+    z: [f64; 2],
+    status: QpStatus,
+    slack_status: QpStatus,
+    almost: bool,
+    infeasible: bool,
+    fallback: Fallback,
+    iterations: u32,
+    /// Clarabel solves this tick.
+    solves: u32,
+    solve_time_us: f64,
+    slack: f64,
+}
+
 /// The safety layer: settings and QP instances fixed at construction, state (tank, last z, last
 /// directions) cleared by `reset`. `filter` allocates nothing (beyond what Clarabel's solve does).
 pub struct SafetyLayer {
@@ -106,25 +184,28 @@ pub struct SafetyLayer {
     max_obstacles: usize,
     segments: Vec<WorldSegment>,
     rows: Vec<BarrierRow>,
+    /// Barrier rows, then the joint speed rows, then the tank row.
     qp_rows: Vec<QpRow>,
-    /// Last direction n per (capsule, obstacle slot): the fallback when d -> 0.
+    /// The same rows with the barrier rows relaxed by the fallback's slack.
+    relaxed_rows: Vec<QpRow>,
+    /// Last direction n per (capsule, obstacle slot): the fallback when d -> 0 (committed, proposed).
     prev_n: Vec<Option<Vector3<f64>>>,
+    next_n: Vec<Option<Vector3<f64>>>,
     qp: TieredQp,
-    slack_qp: Option<TieredQp>,
-    tank: f64,
-    dk_prev: f64,
-    dd_prev: f64,
-    /// k_n + dk_n and d_n + dd_n applied at the previous tick (None right after reset).
-    applied_prev: Option<(f64, f64)>,
-    infeasible_ticks: u64,
+    slack_qp: TieredQp,
+    state: LayerState,
+    proposed: LayerState,
     jac: Mat3x7,
     frame_jac: Mat6x7,
     telemetry: SafetyTelemetry,
 }
 
+/// Two rows per joint: |qd_i| bounded (docs/safety.md "Joint speed rows").
+const SPEED_ROWS: usize = 14;
+
 impl SafetyLayer {
     /// Builds the layer for `model` and at most `max_obstacles` points per tick: validates the settings,
-    /// sizes every buffer and builds the Clarabel instance(s) once.
+    /// sizes every buffer and builds the Clarabel instances once.
     pub fn new(settings: &SafetySettings, model: &RobotModel, max_obstacles: usize) -> Result<Self, ControlError> {
         settings.validate()?;
         let caps = model.capsules();
@@ -137,30 +218,24 @@ impl SafetyLayer {
         let capsules: Vec<CapsuleSpec> =
             caps.iter().map(|c| CapsuleSpec { frame: c.frame, a: c.a, b: c.b, radius: c.radius }).collect();
         let n_pairs = capsules.len() * max_obstacles;
-        // Barrier rows plus the tank row.
-        let qp = TieredQp::new(n_pairs + 1, settings.beta, None, &settings.solver).map_err(ControlError::QpSetup)?;
-        let slack_qp = match settings.infeasible {
-            InfeasiblePolicy::Slack => Some(
-                TieredQp::new(n_pairs + 1, settings.beta, Some(settings.slack_weight), &settings.solver)
-                    .map_err(ControlError::QpSetup)?,
-            ),
-            InfeasiblePolicy::Shutdown => None,
-        };
+        let n_rows = n_pairs + SPEED_ROWS + 1;
+        let qp = TieredQp::new(n_rows, settings.beta, None, &settings.solver).map_err(ControlError::QpSetup)?;
+        let slack_qp =
+            TieredQp::new(n_rows, settings.beta, Some(settings.slack_weight), &settings.solver).map_err(ControlError::QpSetup)?;
         let mut layer = Self {
             settings: settings.clone(),
             segments: vec![WorldSegment::default(); capsules.len()],
             capsules,
             max_obstacles,
             rows: Vec::with_capacity(n_pairs),
-            qp_rows: Vec::with_capacity(n_pairs + 1),
+            qp_rows: Vec::with_capacity(n_rows),
+            relaxed_rows: Vec::with_capacity(n_rows),
             prev_n: vec![None; n_pairs],
+            next_n: vec![None; n_pairs],
             qp,
             slack_qp,
-            tank: settings.tank.initial,
-            dk_prev: 0.0,
-            dd_prev: 0.0,
-            applied_prev: None,
-            infeasible_ticks: 0,
+            state: LayerState::initial(settings),
+            proposed: LayerState::initial(settings),
             jac: Mat3x7::zeros(),
             frame_jac: Mat6x7::zeros(),
             telemetry: SafetyTelemetry::default(),
@@ -171,18 +246,21 @@ impl SafetyLayer {
 
     /// Start of an episode: full tank, no variation, no remembered directions, counters cleared.
     pub fn reset(&mut self) {
-        self.tank = self.settings.tank.initial;
-        self.dk_prev = 0.0;
-        self.dd_prev = 0.0;
-        self.applied_prev = None;
-        self.infeasible_ticks = 0;
+        self.state = LayerState::initial(&self.settings);
+        self.proposed = self.state;
         self.rows.clear();
         self.prev_n.iter_mut().for_each(|n| *n = None);
-        let mut t = SafetyTelemetry { tank: self.tank, ..SafetyTelemetry::default() };
+        self.next_n.iter_mut().for_each(|n| *n = None);
+        let mut t = SafetyTelemetry { tank: self.state.tank, ..SafetyTelemetry::default() };
         Self::clear_per_capsule(&mut t, self.capsules.len());
-        t.qp_status = "Unsolved";
-        t.fallback = "none";
         self.telemetry = t;
+    }
+
+    /// Keeps the state `filter` proposed: call once the tick's torque is accepted. Without it the next
+    /// `filter` starts again from the last committed state.
+    pub fn commit(&mut self) {
+        self.state = self.proposed;
+        self.prev_n.copy_from_slice(&self.next_n);
     }
 
     /// The last tick's signals.
@@ -200,9 +278,9 @@ impl SafetyLayer {
         &self.settings
     }
 
-    /// Tank energy T (J) after the last tick.
+    /// Tank energy T (J) after the last committed tick.
     pub fn tank_energy(&self) -> f64 {
-        self.tank
+        self.state.tank
     }
 
     fn clear_per_capsule(t: &mut SafetyTelemetry, n: usize) {
@@ -218,7 +296,7 @@ impl SafetyLayer {
 
     /// Evaluates every (capsule, obstacle point) row at the state in `input.data` into `self.rows()`.
     /// Points that are not finite (or have a negative radius) and points beyond the capacity are skipped;
-    /// returns how many were skipped.
+    /// returns how many were skipped. The directions it remembers are kept only by `commit`.
     pub fn evaluate_barriers(&mut self, input: &BarrierInput<'_>) -> usize {
         self.rows.clear();
         let minv_c_qd = input.mass_inv * (input.data.coriolis * input.qd);
@@ -237,25 +315,22 @@ impl SafetyLayer {
                 *s = seg;
             }
         }
+        self.next_n.copy_from_slice(&self.prev_n);
         let mut dropped = 0;
         for (oi, ob) in input.obstacles.iter().enumerate() {
-            let ok = ob.position.iter().chain(ob.velocity.iter()).all(|x| x.is_finite())
-                && ob.radius.is_finite()
-                && ob.radius >= 0.0;
-            if oi >= self.max_obstacles || !ok {
+            if oi >= self.max_obstacles || !ob.is_valid() {
                 dropped += 1;
                 continue;
             }
-            let point = ObstaclePoint { position: ob.position, velocity: ob.velocity, radius: ob.radius };
             for (ci, cap) in self.capsules.iter().enumerate() {
                 let (Some(seg), slot) = (self.segments.get(ci), ci * self.max_obstacles + oi) else { continue };
                 let prev = self.prev_n.get(slot).and_then(|p| p.as_ref());
-                let cp = ClosestPoint::compute(seg, &point.position, prev);
+                let cp = ClosestPoint::compute(seg, &ob.position, prev);
                 let jdot_qd = point_kinematics(input.model, input.data, cap.frame, &cp.rho, &mut self.jac);
-                let mut row = barrier_row(&self.settings, &ctx, seg, &cp, &self.jac, &jdot_qd, cap.radius, &point);
+                let mut row = barrier_row(&self.settings, &ctx, seg, &cp, &self.jac, &jdot_qd, cap.radius, ob);
                 row.capsule = ci;
                 row.obstacle = oi;
-                if let Some(p) = self.prev_n.get_mut(slot) {
+                if let Some(p) = self.next_n.get_mut(slot) {
                     *p = Some(cp.n);
                 }
                 self.rows.push(row);
@@ -264,33 +339,49 @@ impl SafetyLayer {
         dropped
     }
 
-    /// The largest per-tick change of dk_n and dd_n whose torque change N^T [Z dq, -v_N] dz stays within
-    /// `z_rate_share` of the per-tick torque budget on every joint.
-    fn z_step(&self, input: &SafetyInput<'_>, z_dq: f64) -> [f64; 2] {
-        let budget = self.settings.z_rate_share * input.torque_step;
-        let nt = input.barrier.n_t.amax();
-        let per = |lever: f64| if nt * lever > 1e-12 { budget / (nt * lever) } else { f64::INFINITY };
-        [per(z_dq.abs()), per(input.barrier.v_n.abs())]
-    }
-
-    /// One tick: rows, alpha, tank row, QP (45), fallback, tank update. Always returns a finite z that
-    /// keeps the tank at or above delta.
+    /// One tick, in stages: barrier rows, bounds, QP rows, solve or fall back, repair, telemetry. Always
+    /// returns a finite z that keeps the tank at or above delta; the state it implies is kept by `commit`.
     pub fn filter(&mut self, input: &SafetyInput<'_>) -> SafetyDecision {
         let dropped = self.evaluate_barriers(&input.barrier);
+        let bounds = self.bounds(input);
+        let counts = self.build_rows(input, &bounds);
+        let outcome = if input.apply_qp { self.solve_or_fall_back(input, &bounds) } else { Self::skipped() };
+        let (z, repaired, fallback) = self.repair(input, &bounds, &outcome);
+        let energy = bounds.tank.energy_after(z);
+        // Energy above the cap is dropped, but what restoring the lowered stiffness would cost is kept.
+        let cap = self.settings.tank.max + bounds.tank.half_dq2 * (-z[0]).max(0.0);
+        let st = &self.state;
+        let infeasible_ticks = st.infeasible_ticks + u64::from(outcome.infeasible);
+        let fallback_ticks = st.fallback_ticks + u64::from(fallback != Fallback::None);
+        self.proposed = LayerState {
+            tank: if energy.is_finite() { energy.min(cap) } else { st.tank },
+            z,
+            applied: Some((input.k_n + z[0], input.d_n + z[1])),
+            infeasible_ticks,
+            fallback_ticks,
+        };
+        self.write_telemetry(input, &bounds, &counts, &outcome, z, repaired, fallback, dropped);
+        SafetyDecision { z }
+    }
+
+    /// Bounds stage: alpha (19), the tank's terms (38)-(43), and the box on z: positivity (44) with its
+    /// margins, the upper bounds, the damper's stability at this M_N, and the per-tick rate bounds.
+    fn bounds(&self, input: &SafetyInput<'_>) -> Bounds {
         let s = &self.settings;
         let (z_dq, v_n) = (input.barrier.z_dq, input.barrier.v_n);
         let (k_n, d_n) = (input.k_n, input.d_n);
-        let (k_in, d_in) = self.applied_prev.unwrap_or((k_n, d_n));
+        let (k_in, d_in) = self.state.applied.unwrap_or((k_n, d_n));
         let alpha = alpha::alpha(s.alpha_fraction, k_in, d_in, input.m_n, input.z.norm_squared(), s.k_c, z_dq.abs());
         let w = v_n - alpha * z_dq;
-        let tank = TankTick::new(self.tank, self.dk_prev, input.dq.norm_squared(), w, input.dt, d_n, s.tank.delta);
+        let prev = [finite_or_zero(self.state.z[0]), finite_or_zero(self.state.z[1])];
+        let tank = TankTick::new(self.state.tank, prev[0], input.dq.norm_squared(), w, input.dt, d_n, s.tank.delta);
         let lo_static = [s.eps_k - k_n, s.eps_d - d_n];
-        // The damping the QP may apply is also bounded by the damper's discrete-time stability at this M_N.
         let d_stable = (s.damping_step_limit * input.m_n / input.dt).max(s.eps_d);
         let hi_static = [s.k_max - k_n, s.d_max.min(d_stable) - d_n];
-        // ... and z may move from last tick's only as fast as the rate-limited torques can follow.
-        let prev = [finite_or_zero(self.dk_prev), finite_or_zero(self.dd_prev)];
-        let step = self.z_step(input, z_dq);
+        // z moves from last tick's only as fast as the rate-limited torques can follow, and k, d only
+        // as fast as their own rate limits allow (the torque bound alone vanishes with its lever).
+        let torque = self.z_step(input, z_dq);
+        let step = [torque[0].min(s.k_rate_limit * input.dt), torque[1].min(s.d_rate_limit * input.dt)];
         let (mut lo, mut hi) = ([0.0; 2], [0.0; 2]);
         for i in 0..2 {
             lo[i] = lo_static[i].max(prev[i] - step[i]);
@@ -302,93 +393,205 @@ impl SafetyLayer {
                 (lo[i], hi[i]) = (edge, edge);
             }
         }
-        let box_radius = lo[0].abs().max(hi[0].abs()).hypot(lo[1].abs().max(hi[1].abs()));
+        Bounds { lo_static, hi_static, lo, hi, prev, step, alpha, tank }
+    }
 
-        // QP rows: barrier rows (non-finite ones become unsatisfiable), then the tank row.
+    /// The largest per-tick change of dk_n and dd_n whose torque change N^T [Z dq, -v_N] dz stays within
+    /// `z_rate_share` of the per-tick torque budget on every joint.
+    fn z_step(&self, input: &SafetyInput<'_>, z_dq: f64) -> [f64; 2] {
+        let budget = self.settings.z_rate_share * input.torque_step;
+        let nt = input.barrier.n_t.amax();
+        let per = |lever: f64| if nt * lever > 1e-12 { budget / (nt * lever) } else { f64::INFINITY };
+        [per(z_dq.abs()), per(input.barrier.v_n.abs())]
+    }
+
+    /// Rows stage: the barrier rows (34) (non-finite ones become unsatisfiable), the joint speed rows, then
+    /// the tank row (41). The barrier rows carry the fallback's slack coefficient d_i.
+    fn build_rows(&mut self, input: &SafetyInput<'_>, bounds: &Bounds) -> RowCounts {
+        let (lo, hi) = (bounds.lo, bounds.hi);
+        let box_radius = lo[0].abs().max(hi[0].abs()).hypot(lo[1].abs().max(hi[1].abs()));
         self.qp_rows.clear();
-        let mut unsatisfiable = 0;
-        let mut relaxed = 0;
+        let mut counts = RowCounts::default();
         for r in &self.rows {
-            relaxed += usize::from(r.relaxed);
-            let row = if r.is_finite() { QpRow { a: r.a_z, b: r.b_z, slack: if r.relaxed { 0.0 } else { r.d } } } else { QpRow { a: [0.0; 2], b: -1.0, slack: 0.0 } };
+            counts.relaxed += usize::from(r.relaxed);
+            let row = if r.is_finite() {
+                QpRow { a: r.a_z, b: r.b_z, slack: if r.relaxed { 0.0 } else { r.d } }
+            } else {
+                QpRow { a: [0.0; 2], b: -1.0, slack: 0.0 }
+            };
             let an = row.a[0].hypot(row.a[1]);
             if row.b < 0.0 && an * box_radius < -row.b {
-                unsatisfiable += 1;
+                counts.unsatisfiable += 1;
             }
+            counts.demanding += usize::from(row.b < 0.0);
             self.qp_rows.push(row);
         }
-        self.qp_rows.push(tank.row());
+        counts.speed = self.push_speed_rows(input);
+        self.qp_rows.push(bounds.tank.row());
+        counts
+    }
 
-        let mut status = "Skipped";
-        let mut slack_status = "";
-        let mut almost = false;
-        let mut infeasible = false;
-        let mut fallback = "none";
-        let mut iterations = 0;
-        let mut solve_time_us = 0.0;
-        let mut slack = 0.0;
-        // Safety shutdown of the null-space motion: spring off; the damper stays at least nominal and keeps
-        // any increase the QP applied last tick (braking harder never drains the tank).
-        // Reached at the rate the torques can follow (z_rate_share), like every other change of z.
-        let dd_keep = prev[1].max(0.0).min(hi_static[1].max(lo_static[1]));
-        let shutdown = [
-            (-k_n).max(prev[0] - step[0]),
-            dd_keep.clamp(prev[1] - step[1], prev[1] + step[1]),
-        ];
-        let mut z = [0.0; 2];
-        if input.apply_qp {
-            let sol = self.qp.solve(&self.qp_rows, lo, hi);
-            status = if sol.trivial { "ZeroFeasible" } else { qp::status_name(sol.status) };
-            iterations += sol.iterations;
-            solve_time_us += sol.solve_time_us;
-            almost = sol.status == clarabel::solver::SolverStatus::AlmostSolved;
-            if sol.accepted() {
-                z = sol.z;
-            } else {
-                infeasible = true;
-                z = shutdown;
-                fallback = "shutdown";
-                if let Some(sq) = self.slack_qp.as_mut() {
-                    let ss = sq.solve(&self.qp_rows, lo, hi);
-                    slack_status = qp::status_name(ss.status);
-                    iterations += ss.iterations;
-                    solve_time_us += ss.solve_time_us;
-                    if ss.accepted() {
-                        z = ss.z;
-                        slack = ss.s;
-                        fallback = "slack";
-                    }
-                }
+    /// Joint speed rows. One tick ahead qdd = a_nom + M^-1 N^T [Z dq, -v_N] z with M^-1 N^T = Z^T / M_N,
+    /// a_nom = M^-1 (k^d - C qd); each joint gets +-qdd_i <= speed_gamma (limit_i -+ qd_i), limit_i =
+    /// speed_limit_fraction qd_max,i. The right-hand side is floored at 0: the rows bound what z adds,
+    /// never demand that z repair what the nominal torque does (so z = 0 always satisfies them, and
+    /// they never make the QP infeasible on their own). Returns how many were kept.
+    fn push_speed_rows(&mut self, input: &SafetyInput<'_>) -> usize {
+        let b = &input.barrier;
+        let s = &self.settings;
+        if !(input.m_n > 0.0) {
+            return 0;
+        }
+        let a_nom = b.mass_inv * (b.u_nominal - b.data.coriolis * b.qd);
+        let qd_max = b.model.qd_max();
+        let mut kept = 0;
+        for i in 0..7 {
+            let gain = input.z[i] / input.m_n;
+            let a = [gain * b.z_dq, -gain * b.v_n];
+            if !(a[0].is_finite() && a[1].is_finite()) || (a[0] == 0.0 && a[1] == 0.0) {
+                continue;
+            }
+            let limit = s.speed_limit_fraction * qd_max[i];
+            let up = s.speed_gamma * (limit - b.qd[i]) - a_nom[i];
+            let down = s.speed_gamma * (limit + b.qd[i]) + a_nom[i];
+            if up.is_finite() && down.is_finite() {
+                self.qp_rows.push(QpRow { a, b: up.max(0.0), slack: 0.0 });
+                self.qp_rows.push(QpRow { a: [-a[0], -a[1]], b: down.max(0.0), slack: 0.0 });
+                kept += 2;
             }
         }
-        // Hard constraints hold exactly for what is applied: box (positivity, bounds), then the tank.
+        kept
+    }
+
+    fn skipped() -> Outcome {
+        Outcome {
+            z: [0.0; 2],
+            status: QpStatus::Skipped,
+            slack_status: QpStatus::Unsolved,
+            almost: false,
+            infeasible: false,
+            fallback: Fallback::None,
+            iterations: 0,
+            solves: 0,
+            solve_time_us: 0.0,
+            slack: 0.0,
+        }
+    }
+
+    /// Solve stage: the QP (45); without an accepted answer, the policy's fallback.
+    fn solve_or_fall_back(&mut self, input: &SafetyInput<'_>, bounds: &Bounds) -> Outcome {
+        let (lo, hi) = (bounds.lo, bounds.hi);
+        let sol = self.qp.solve(&self.qp_rows, lo, hi);
+        let mut out = Outcome {
+            z: sol.z,
+            status: QpStatus::of(&sol),
+            slack_status: QpStatus::Unsolved,
+            almost: sol.status == clarabel::solver::SolverStatus::AlmostSolved,
+            infeasible: false,
+            fallback: Fallback::None,
+            iterations: sol.iterations,
+            solves: sol.calls,
+            solve_time_us: sol.solve_time_us,
+            slack: 0.0,
+        };
+        if sol.accepted() {
+            return out;
+        }
+        out.infeasible = true;
+        match self.settings.infeasible {
+            InfeasiblePolicy::Shutdown => {
+                out.z = Self::shutdown(input, bounds);
+                out.fallback = Fallback::Shutdown;
+            }
+            InfeasiblePolicy::LeastViolation => self.least_violation(bounds, &mut out),
+        }
+        out
+    }
+
+    /// The least worst barrier violation: first min s (with a large weight on s) subject to
+    /// A' z - d_i s <= b' on the barrier rows and the speed rows, tank and box hard; then the plain QP
+    /// with the barrier rows relaxed by that s (the usual objective among the least-violating z). It
+    /// never brakes a null-space motion that raises h: braking would only lower dh/dt. If the first
+    /// stage fails, last tick's z is held (inside this tick's box; `repair` keeps the tank).
+    fn least_violation(&mut self, bounds: &Bounds, out: &mut Outcome) {
+        let (lo, hi) = (bounds.lo, bounds.hi);
+        let first = self.slack_qp.solve(&self.qp_rows, lo, hi);
+        out.slack_status = QpStatus::of(&first);
+        out.iterations += first.iterations;
+        out.solves += first.calls;
+        out.solve_time_us += first.solve_time_us;
+        if !first.accepted() {
+            out.z = [bounds.prev[0].clamp(lo[0], hi[0].max(lo[0])), bounds.prev[1].clamp(lo[1], hi[1].max(lo[1]))];
+            out.fallback = Fallback::Hold;
+            return;
+        }
+        // A hair above the first stage's s so that the relaxed problem is feasible to solver tolerance.
+        let s = first.s.max(0.0) * (1.0 + 1e-6) + 1e-9;
+        self.relaxed_rows.clear();
+        self.relaxed_rows.extend(self.qp_rows.iter().map(|r| QpRow { a: r.a, b: r.b + r.slack * s, slack: 0.0 }));
+        let second = self.qp.solve(&self.relaxed_rows, lo, hi);
+        out.iterations += second.iterations;
+        out.solves += second.calls;
+        out.solve_time_us += second.solve_time_us;
+        out.z = if second.accepted() { second.z } else { first.z };
+        out.slack = first.s;
+        out.fallback = Fallback::LeastViolation;
+    }
+
+    /// The paper's safety shutdown of the null-space motion: spring off; the damper stays at least nominal
+    /// and keeps any increase the QP applied last tick (braking harder never drains the tank). Reached at
+    /// the rate the torques can follow, like every other change of z.
+    fn shutdown(input: &SafetyInput<'_>, b: &Bounds) -> [f64; 2] {
+        let dd_keep = b.prev[1].max(0.0).min(b.hi_static[1].max(b.lo_static[1]));
+        [(-input.k_n).max(b.prev[0] - b.step[0]), dd_keep.clamp(b.prev[1] - b.step[1], b.prev[1] + b.step[1])]
+    }
+
+    /// Repair stage: the hard constraints hold exactly for what is applied, the box (positivity, bounds,
+    /// rates) first, then the tank (dk_n lowered just enough). A z the tank cannot take even then is
+    /// replaced by the shutdown, which never drains it.
+    fn repair(&self, input: &SafetyInput<'_>, bounds: &Bounds, out: &Outcome) -> ([f64; 2], bool, Fallback) {
+        let (lo, hi) = (bounds.lo, bounds.hi);
+        let mut z = out.z;
+        let mut fallback = out.fallback;
         let mut repaired = false;
-        if fallback != "shutdown" {
+        if fallback != Fallback::Shutdown {
             let clamped = [z[0].clamp(lo[0], hi[0].max(lo[0])), z[1].clamp(lo[1], hi[1].max(lo[1]))];
-            let fixed = tank.repair(clamped);
+            let fixed = bounds.tank.repair(clamped);
             repaired = (fixed[0] - z[0]).abs() > 1e-9 || (fixed[1] - z[1]).abs() > 1e-9;
             z = fixed;
         }
-        if !(z[0].is_finite() && z[1].is_finite()) || tank.energy_after(z) < s.tank.delta {
-            // Shutdown only lowers dk_n and keeps d_n: it never empties the tank.
-            z = if shutdown[0].is_finite() { shutdown } else { [0.0; 2] };
-            fallback = "shutdown";
+        if !(z[0].is_finite() && z[1].is_finite()) || bounds.tank.energy_after(z) < self.settings.tank.delta {
+            let shutdown = Self::shutdown(input, bounds);
+            z = if shutdown[0].is_finite() && shutdown[1].is_finite() { shutdown } else { [0.0; 2] };
+            fallback = Fallback::Shutdown;
         }
-        let energy = tank.energy_after(z);
-        self.tank = if energy.is_finite() { energy.min(s.tank.max) } else { self.tank };
-        self.dk_prev = z[0];
-        self.dd_prev = z[1];
-        self.applied_prev = Some((k_n + z[0], d_n + z[1]));
-        self.infeasible_ticks += u64::from(infeasible);
+        (z, repaired, fallback)
+    }
 
-        // Telemetry.
+    /// Telemetry stage: the /safety message of this tick.
+    #[allow(clippy::too_many_arguments)]
+    fn write_telemetry(
+        &mut self,
+        input: &SafetyInput<'_>,
+        bounds: &Bounds,
+        counts: &RowCounts,
+        out: &Outcome,
+        z: [f64; 2],
+        repaired: bool,
+        fallback: Fallback,
+        dropped: usize,
+    ) {
+        let (k_n, d_n) = (input.k_n, input.d_n);
         let mut active = 0;
         let n_caps = self.capsules.len();
         let mut t = SafetyTelemetry { t: input.t, ..SafetyTelemetry::default() };
         Self::clear_per_capsule(&mut t, n_caps);
+        let is_active = |a: [f64; 2], b: f64| {
+            let an = a[0].hypot(a[1]);
+            an > 0.0 && a[0] * z[0] + a[1] * z[1] >= b - ACTIVE_TOL * an
+        };
         for r in &self.rows {
-            let an = r.a_z[0].hypot(r.a_z[1]);
-            if !r.relaxed && an > 0.0 && r.a_z[0] * z[0] + r.a_z[1] * z[1] >= r.b_z - ACTIVE_TOL * an {
+            if !r.relaxed && is_active(r.a_z, r.b_z) {
                 active += 1;
             }
             if r.capsule < n_caps && r.h < t.h.values[r.capsule] {
@@ -403,31 +606,39 @@ impl SafetyLayer {
                 t.h_min_capsule = r.capsule as i32;
             }
         }
+        let n_barrier = self.rows.len();
+        let speed = self.qp_rows.get(n_barrier..n_barrier + counts.speed).unwrap_or(&[]);
+        t.speed_rows = counts.speed;
+        t.speed_rows_active = if input.apply_qp { speed.iter().filter(|r| is_active(r.a, r.b)).count() } else { 0 };
+        let tank_row = bounds.tank.row();
+        t.tank_cannot_restore = input.apply_qp && counts.demanding == 0 && z[0] < -1e-9 && is_active(tank_row.a, tank_row.b);
         t.n_obstacles = input.barrier.obstacles.len().saturating_sub(dropped);
         t.obstacles_dropped = dropped;
         t.dk_n = z[0];
         t.dd_n = z[1];
         t.k_applied = k_n + z[0];
         t.d_applied = d_n + z[1];
-        t.tank = self.tank;
-        t.alpha = alpha;
-        t.qp_status = status;
-        t.slack_status = slack_status;
-        t.almost_solved = almost;
+        t.tank = self.proposed.tank;
+        t.alpha = bounds.alpha;
+        t.qp_status = out.status;
+        t.slack_status = out.slack_status;
+        t.almost_solved = out.almost;
         t.active_rows = active;
         t.qp_active = active > 0 || z[0].abs() > 1e-9 || z[1].abs() > 1e-9;
-        t.rows = self.rows.len();
-        t.relaxed_rows = relaxed;
-        t.unsatisfiable_rows = unsatisfiable;
-        t.infeasible = infeasible;
-        t.infeasible_ticks = self.infeasible_ticks;
+        t.rows = n_barrier;
+        t.relaxed_rows = counts.relaxed;
+        t.unsatisfiable_rows = counts.unsatisfiable;
+        t.demanding_rows = counts.demanding;
+        t.infeasible = out.infeasible;
+        t.infeasible_ticks = self.proposed.infeasible_ticks;
         t.fallback = fallback;
+        t.fallback_ticks = self.proposed.fallback_ticks;
         t.repaired = repaired;
-        t.solve_time_us = solve_time_us;
-        t.iterations = iterations;
-        t.slack = slack;
+        t.solve_time_us = out.solve_time_us;
+        t.iterations = out.iterations;
+        t.solves = out.solves;
+        t.slack = out.slack;
         self.telemetry = t;
-        SafetyDecision { z }
     }
 }
 

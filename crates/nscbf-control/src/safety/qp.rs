@@ -124,6 +124,8 @@ pub struct QpSolution {
     pub solve_time_us: f64,
     /// z = 0 satisfied every row: the optimum without calling Clarabel.
     pub trivial: bool,
+    /// Clarabel solves behind this answer (0 or 1).
+    pub calls: u32,
 }
 
 impl QpSolution {
@@ -133,21 +135,61 @@ impl QpSolution {
     }
 }
 
-/// Clarabel's status as a stable string for telemetry.
-pub fn status_name(s: SolverStatus) -> &'static str {
-    match s {
-        SolverStatus::Unsolved => "Unsolved",
-        SolverStatus::Solved => "Solved",
-        SolverStatus::PrimalInfeasible => "PrimalInfeasible",
-        SolverStatus::DualInfeasible => "DualInfeasible",
-        SolverStatus::AlmostSolved => "AlmostSolved",
-        SolverStatus::AlmostPrimalInfeasible => "AlmostPrimalInfeasible",
-        SolverStatus::AlmostDualInfeasible => "AlmostDualInfeasible",
-        SolverStatus::MaxIterations => "MaxIterations",
-        SolverStatus::MaxTime => "MaxTime",
-        SolverStatus::NumericalError => "NumericalError",
-        SolverStatus::InsufficientProgress => "InsufficientProgress",
-        SolverStatus::CallbackTerminated => "CallbackTerminated",
+/// A QP's outcome as recorded: Clarabel's status, or what the layer decided without calling it.
+/// Serialized as the variant's name (the strings /safety has always carried).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub enum QpStatus {
+    /// Not solved (before the first tick, or the second stage of a fallback that did not run).
+    #[default]
+    Unsolved,
+    /// The QP was not applied (no_qp, no_ns).
+    Skipped,
+    /// z = 0 satisfied every row: the optimum, Clarabel not called.
+    ZeroFeasible,
+    /// Clarabel: solved.
+    Solved,
+    /// Clarabel: solved to reduced accuracy (accepted).
+    AlmostSolved,
+    /// Clarabel: no z satisfies the rows.
+    PrimalInfeasible,
+    /// Clarabel: unbounded (cannot happen with the box).
+    DualInfeasible,
+    /// Clarabel: infeasible to reduced accuracy.
+    AlmostPrimalInfeasible,
+    /// Clarabel: unbounded to reduced accuracy.
+    AlmostDualInfeasible,
+    /// Clarabel: iteration limit.
+    MaxIterations,
+    /// Clarabel: time limit.
+    MaxTime,
+    /// Clarabel: numerical error (or more rows than the instance holds).
+    NumericalError,
+    /// Clarabel: stalled.
+    InsufficientProgress,
+    /// Clarabel: stopped by a callback (unused).
+    CallbackTerminated,
+}
+
+impl QpStatus {
+    /// The status of a solution (ZeroFeasible when no solve was needed).
+    pub fn of(sol: &QpSolution) -> Self {
+        if sol.trivial {
+            return Self::ZeroFeasible;
+        }
+        match sol.status {
+            SolverStatus::Unsolved => Self::Unsolved,
+            SolverStatus::Solved => Self::Solved,
+            SolverStatus::PrimalInfeasible => Self::PrimalInfeasible,
+            SolverStatus::DualInfeasible => Self::DualInfeasible,
+            SolverStatus::AlmostSolved => Self::AlmostSolved,
+            SolverStatus::AlmostPrimalInfeasible => Self::AlmostPrimalInfeasible,
+            SolverStatus::AlmostDualInfeasible => Self::AlmostDualInfeasible,
+            SolverStatus::MaxIterations => Self::MaxIterations,
+            SolverStatus::MaxTime => Self::MaxTime,
+            SolverStatus::NumericalError => Self::NumericalError,
+            SolverStatus::InsufficientProgress => Self::InsufficientProgress,
+            SolverStatus::CallbackTerminated => Self::CallbackTerminated,
+        }
     }
 }
 
@@ -217,13 +259,14 @@ impl TwoVarQp {
                 iterations: 0,
                 solve_time_us: 0.0,
                 trivial: false,
+                calls: 0,
             };
         }
         // z = 0, the unconstrained minimiser, is the optimum whenever it satisfies every row; Clarabel is
         // not called then (its iterations can stall when the solution activates no constraint).
         let zero_ok = rows.iter().all(|r| r.b >= 0.0) && lo[0] <= 0.0 && lo[1] <= 0.0 && hi[0] >= 0.0 && hi[1] >= 0.0;
         if zero_ok {
-            return QpSolution { status: SolverStatus::Solved, z: [0.0; 2], s: 0.0, iterations: 0, solve_time_us: 0.0, trivial: true };
+            return QpSolution { status: SolverStatus::Solved, z: [0.0; 2], s: 0.0, iterations: 0, solve_time_us: 0.0, trivial: true, calls: 0 };
         }
         let beta = self.beta;
         // y-space box: |y0| <= max(|lo0|,|hi0|), |y1| <= beta * max(..), 0 <= y2 <= sigma * S_CAP.
@@ -262,6 +305,7 @@ impl TwoVarQp {
                 iterations: 0,
                 solve_time_us: start.elapsed().as_secs_f64() * 1e6,
                 trivial: false,
+                calls: 0,
             };
         }
         self.solver.solve();
@@ -286,6 +330,7 @@ impl TwoVarQp {
             iterations: sol.iterations,
             solve_time_us: start.elapsed().as_secs_f64() * 1e6,
             trivial: false,
+            calls: 1,
         }
     }
 }
@@ -447,13 +492,15 @@ impl TieredQp {
         self.scratch.clear();
         self.scratch.extend(self.keyed.iter().map(|(_, r)| *r));
         let mut used = REDUCED_ROWS;
-        let (mut iterations, mut solve_time_us) = (0, 0.0);
+        let (mut iterations, mut solve_time_us, mut calls) = (0, 0.0, 0);
         loop {
             let mut sol = Self::solve_in(&mut self.tiers, &self.scratch[..used], lo, hi);
             iterations += sol.iterations;
             solve_time_us += sol.solve_time_us;
+            calls += sol.calls;
             sol.iterations = iterations;
             sol.solve_time_us = solve_time_us;
+            sol.calls = calls;
             if !sol.accepted() || used == n {
                 return sol;
             }
@@ -475,7 +522,7 @@ impl TieredQp {
     fn solve_in(tiers: &mut [TwoVarQp], rows: &[QpRow], lo: [f64; 2], hi: [f64; 2]) -> QpSolution {
         match tiers.iter_mut().find(|t| t.capacity() >= rows.len()) {
             Some(t) => t.solve(rows, lo, hi),
-            None => QpSolution { status: SolverStatus::NumericalError, z: [0.0; 2], s: 0.0, iterations: 0, solve_time_us: 0.0, trivial: false },
+            None => QpSolution { status: SolverStatus::NumericalError, z: [0.0; 2], s: 0.0, iterations: 0, solve_time_us: 0.0, trivial: false, calls: 0 },
         }
     }
 }

@@ -24,15 +24,20 @@ pub enum ObstacleMotion {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum InfeasiblePolicy {
-    /// z = [-k_n, max(dd_prev, 0)]: the null-space spring is switched off, the damping kept at the larger of
-    /// the nominal and the last applied one (default).
+    /// The least worst barrier violation (default): a slack s on the barrier rows, tank, box and speed
+    /// rows hard, min s first, then the usual objective at that s (docs/safety.md "Infeasibility"); if no
+    /// such z is found, last tick's z is held.
     #[default]
+    LeastViolation,
+    /// The paper's safety shutdown: z = [-k_n, max(dd_prev, 0)], the null-space spring off, the damping
+    /// kept at the larger of the nominal and the last applied one. For reproduction: it brakes every
+    /// null-space motion, also one that carries a link away from the head.
     Shutdown,
-    /// Re-solve with a slack on the barrier rows (cost slack_weight s^2); shutdown if that fails too.
-    Slack,
 }
 
-/// The energy tank of (38)-(43) (`[controller.safety.tank]`).
+/// The energy tank of (38)-(43) (`[controller.safety.tank]`). Energy above `max` is not stored, except
+/// what restoring the stiffness the QP lowered would cost at the current |dq| (1/2 |dq|^2 max(-dk_n, 0)):
+/// that energy came out of the spring and is kept for giving it back (docs/safety.md "Recovery").
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TankSettings {
@@ -46,7 +51,7 @@ pub struct TankSettings {
 
 impl Default for TankSettings {
     fn default() -> Self {
-        Self { initial: 1.0, delta: 0.01, max: 2.0 }
+        Self { initial: 2.0, delta: 0.01, max: 5.0 }
     }
 }
 
@@ -100,11 +105,23 @@ pub struct SafetySettings {
     /// within it, in the QP and in the fallback, so the rate-limited actuators can follow the variation.
     /// Large values switch it off (the paper's instantaneous variation and shutdown).
     pub z_rate_share: f64,
+    /// Largest change of k_n + dk_n per second (Nm/rad/s), > 0: bounds k_applied's per-tick change where
+    /// the torque-based bound of `z_rate_share` does not (Z dq -> 0 gives the QP's dk no torque lever).
+    pub k_rate_limit: f64,
+    /// Largest change of d_n + dd_n per second (Nms/rad/s), > 0 (likewise for v_N -> 0).
+    pub d_rate_limit: f64,
+    /// Joint speed rows in z: the QP may not drive |qd_i| above this fraction of the Panda's qd_max,i
+    /// (the rest is the braking margin for what z cannot act on), in (0, 1].
+    pub speed_limit_fraction: f64,
+    /// Rate of the joint speed rows (1/s), > 0: d|qd_i|/dt <= speed_gamma (limit - |qd_i|), so the limit
+    /// is approached exponentially, never crossed by the QP's variation.
+    pub speed_gamma: f64,
     /// beta of W_z = diag(1, beta) (28): cost 1/2 (dk^2 + beta^2 dd^2), > 0.
     pub beta: f64,
-    /// `"shutdown"` (default) or `"slack"`.
+    /// `"least_violation"` (default) or `"shutdown"` (the paper's).
     pub infeasible: InfeasiblePolicy,
-    /// Weight w of the slack cost w s^2 (s in m/s^2 of dh/dt), > 0.
+    /// Weight w of the slack cost w s^2 in the first stage of `least_violation` (s in m/s^2 of dh/dt), > 0;
+    /// large, so that the first stage minimises s before |z|.
     pub slack_weight: f64,
     /// Clarabel's limits and tolerances.
     pub solver: QpSolverSettings,
@@ -132,9 +149,13 @@ impl Default for SafetySettings {
             d_max: 200.0,
             damping_step_limit: 0.5,
             z_rate_share: 0.5,
+            k_rate_limit: 200.0,
+            d_rate_limit: 2000.0,
+            speed_limit_fraction: 0.9,
+            speed_gamma: 20.0,
             beta: 1.0,
-            infeasible: InfeasiblePolicy::Shutdown,
-            slack_weight: 100.0,
+            infeasible: InfeasiblePolicy::LeastViolation,
+            slack_weight: 1e4,
             solver: QpSolverSettings::default(),
         }
     }
@@ -198,6 +219,12 @@ impl SafetySettings {
         }
         positive("damping_step_limit", self.damping_step_limit)?;
         positive("z_rate_share", self.z_rate_share)?;
+        positive("k_rate_limit", self.k_rate_limit)?;
+        positive("d_rate_limit", self.d_rate_limit)?;
+        if !(self.speed_limit_fraction > 0.0 && self.speed_limit_fraction <= 1.0) {
+            return Err(SettingsError::new("speed_limit_fraction", format!("must be in (0, 1], got {}", self.speed_limit_fraction)));
+        }
+        positive("speed_gamma", self.speed_gamma)?;
         positive("beta", self.beta)?;
         positive("slack_weight", self.slack_weight)?;
         self.solver.validate()

@@ -2,6 +2,24 @@
 
 use serde::ser::{Serialize, SerializeSeq, Serializer};
 
+use super::qp::QpStatus;
+
+/// What replaced the QP's answer on a tick where it had none (docs/safety.md "Infeasibility").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Fallback {
+    /// The QP's own answer was applied.
+    #[default]
+    None,
+    /// The least worst barrier violation (slack QP, then the objective at that slack).
+    LeastViolation,
+    /// Last tick's z, kept inside this tick's box and tank (nothing better was found).
+    Hold,
+    /// The paper's shutdown of the null-space spring (policy `shutdown`, or the last resort when the
+    /// tank could not be kept otherwise).
+    Shutdown,
+}
+
 /// Most capsules a model may carry (the Panda has 8: link1..link7 and the hand).
 pub const MAX_CAPSULES: usize = 8;
 
@@ -73,9 +91,9 @@ pub struct SafetyTelemetry {
     pub alpha: f64,
     /// Clarabel's status of the first (plain) QP; "Skipped" when the QP is not applied (no_qp, no_ns),
     /// "ZeroFeasible" when z = 0 satisfies every row (the optimum, no solve needed).
-    pub qp_status: &'static str,
-    /// Status of the slack QP when it ran, else "".
-    pub slack_status: &'static str,
+    pub qp_status: QpStatus,
+    /// Status of the fallback's slack QP when it ran, else "Unsolved".
+    pub slack_status: QpStatus,
     /// The plain QP's answer was AlmostSolved (accepted, reduced accuracy).
     pub almost_solved: bool,
     /// Some barrier row is active at the applied z, or z != 0.
@@ -88,18 +106,31 @@ pub struct SafetyTelemetry {
     pub relaxed_rows: usize,
     /// Rows whose A' is zero (no null-space authority) and whose b' < 0: they cannot be satisfied.
     pub unsatisfiable_rows: usize,
+    /// Barrier rows that z = 0 violates (b' < 0): the QP has to act. None means no row is near activation.
+    pub demanding_rows: usize,
+    /// Joint speed rows (two per joint) the QP kept this tick, and how many are active at z.
+    pub speed_rows: usize,
+    /// Joint speed rows active at the applied z.
+    pub speed_rows_active: usize,
+    /// No barrier row demands anything, the stiffness is below nominal, and the tank cannot pay for
+    /// raising it further this tick (its row is active): the recovery waits for the tank.
+    pub tank_cannot_restore: bool,
     /// The plain QP had no accepted solution this tick.
     pub infeasible: bool,
     /// Ticks with `infeasible` since reset.
     pub infeasible_ticks: u64,
-    /// "none", "slack" or "shutdown".
-    pub fallback: &'static str,
+    /// "none", "least_violation", "hold" or "shutdown".
+    pub fallback: Fallback,
+    /// Ticks with a fallback since reset.
+    pub fallback_ticks: u64,
     /// The applied z was moved onto the hard constraints (box, tank) after the solve by more than 1e-9.
     pub repaired: bool,
     /// Wall-clock time of the QP solves this tick (microseconds).
     pub solve_time_us: f64,
-    /// Interior-point iterations this tick (both solves).
+    /// Interior-point iterations this tick (every solve).
     pub iterations: u32,
+    /// Clarabel solves this tick (0 when z = 0 was feasible; 3 for a least-violation fallback).
+    pub solves: u32,
     /// Slack s of the slack QP (m/s^2), 0 otherwise.
     pub slack: f64,
 }
@@ -135,12 +166,18 @@ pub const SAFETY_TELEMETRY_SCHEMA: &str = r#"{
     "rows": {"type": "integer"},
     "relaxed_rows": {"type": "integer"},
     "unsatisfiable_rows": {"type": "integer"},
+    "demanding_rows": {"type": "integer", "description": "barrier rows z = 0 violates (the QP must act)"},
+    "speed_rows": {"type": "integer", "description": "joint speed rows in the QP"},
+    "speed_rows_active": {"type": "integer"},
+    "tank_cannot_restore": {"type": "boolean", "description": "stiffness below nominal, no demanding row, tank row active"},
     "infeasible": {"type": "boolean"},
     "infeasible_ticks": {"type": "integer"},
-    "fallback": {"type": "string", "enum": ["none", "slack", "shutdown"]},
+    "fallback": {"type": "string", "enum": ["none", "least_violation", "hold", "shutdown"]},
+    "fallback_ticks": {"type": "integer"},
     "repaired": {"type": "boolean"},
     "solve_time_us": {"type": "number"},
     "iterations": {"type": "integer"},
+    "solves": {"type": "integer", "description": "Clarabel solves this tick"},
     "slack": {"type": "number"}
   },
   "required": ["t", "h", "d", "gap", "rho", "h_min", "dk_n", "dd_n", "k_applied", "d_applied", "tank", "alpha",

@@ -7,12 +7,11 @@ use nscbf_model::{Mat3x7, Mat7, RobotData, RobotModel, Vec7};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-use super::barrier::{barrier_row, class_k, ObstaclePoint, RowContext};
+use super::barrier::{barrier_row, class_k, RowContext};
 use super::capsule::{ClosestPoint, WorldSegment};
 use super::qp::{QpRow, QpSolverSettings, TwoVarQp};
 use super::tank::TankTick;
 use super::*;
-use crate::controller::Obstacle;
 
 // ---------------------------------------------------------------------------------------------------
 // Shared fixtures.
@@ -353,7 +352,7 @@ fn synthetic_row(settings: &SafetySettings, d: f64, d_s_extra: f64, jac: Mat3x7,
     let seg = WorldSegment { a: Vector3::new(-0.1, 0.0, 0.0), e: Vector3::new(0.2, 0.0, 0.0), e_dot: Vector3::new(0.0, 0.1, 0.0) };
     let p = Vector3::new(0.0, d, 0.0);
     let cp = ClosestPoint::compute(&seg, &p, None);
-    let ob = ObstaclePoint { position: p, velocity: v_o, radius: 0.1 };
+    let ob = Obstacle { position: p, velocity: v_o, radius: 0.1 };
     barrier_row(settings, &ctx, &seg, &cp, &jac, &Vector3::new(0.01, -0.02, 0.03), 0.05 + d_s_extra, &ob)
 }
 
@@ -427,7 +426,7 @@ fn layer_on_degenerate_states_returns_finite_z_and_keeps_the_tank() {
     let model = panda();
     let q = model.q_mid();
     let s = state(&model, q, Vec7::zeros(), Vec7::zeros(), Vec7::zeros());
-    let mut layer = match SafetyLayer::new(&SafetySettings::default(), &model, 4) {
+    let mut layer = match SafetyLayer::new(&SafetySettings { infeasible: InfeasiblePolicy::Shutdown, ..SafetySettings::default() }, &model, 4) {
         Ok(l) => l,
         Err(e) => panic!("{e}"),
     };
@@ -442,18 +441,20 @@ fn layer_on_degenerate_states_returns_finite_z_and_keeps_the_tank() {
     assert!(dec.z.iter().all(|x| x.is_finite()));
     assert_eq!(t.obstacles_dropped, 1);
     assert!(layer.rows().iter().all(|r| r.is_finite()));
-    assert!(t.infeasible && t.fallback == "shutdown" && t.unsatisfiable_rows > 0, "{t:?}");
-    assert_eq!(dec.z, [-20.0, 0.0]);
+    assert!(t.infeasible && t.fallback == Fallback::Shutdown && t.unsatisfiable_rows > 0, "{t:?}");
+    // The spring goes off at the stiffness rate limit (k_rate_limit dt per tick), the damping is kept.
+    let k_step = SafetySettings::default().k_rate_limit * 1e-3;
+    assert!((dec.z[0] + k_step).abs() < 1e-12 && dec.z[1] == 0.0, "{:?}", dec.z);
     assert!(t.tank >= SafetySettings::default().tank.delta);
     assert_eq!(t.infeasible_ticks, 1);
-    // Slack policy: same state, the slack QP absorbs the violation.
-    let mut slack = match SafetyLayer::new(&SafetySettings { infeasible: InfeasiblePolicy::Slack, ..SafetySettings::default() }, &model, 4) {
+    // Least-violation policy: same state, the slack QP absorbs the violation.
+    let mut slack = match SafetyLayer::new(&SafetySettings { infeasible: InfeasiblePolicy::LeastViolation, ..SafetySettings::default() }, &model, 4) {
         Ok(l) => l,
         Err(e) => panic!("{e}"),
     };
     let dec = slack.filter(&input(&model, &s, &obstacles, 20.0, 5.0, true));
     let t = slack.telemetry();
-    assert!(t.infeasible && t.fallback == "slack" && t.slack > 0.0, "{t:?}");
+    assert!(t.infeasible && t.fallback == Fallback::LeastViolation && t.slack > 0.0, "{t:?}");
     assert!(dec.z.iter().all(|x| x.is_finite()));
 }
 
@@ -654,11 +655,15 @@ fn barrier_row_predicts_dh_dt_along_trajectories() {
 fn layer_random_sequences_keep_tank_and_finiteness() {
     let model = panda();
     let mut rng = StdRng::seed_from_u64(13);
-    for policy in [InfeasiblePolicy::Shutdown, InfeasiblePolicy::Slack] {
+    for policy in [InfeasiblePolicy::Shutdown, InfeasiblePolicy::LeastViolation] {
         let settings = SafetySettings {
             infeasible: policy,
             tank: TankSettings { initial: 0.05, delta: 0.01, max: 0.2 },
             omega: 0.6,
+            // Random states tick after tick: without rate limits, so that Clarabel sees unrelated problems.
+            k_rate_limit: 1e9,
+            d_rate_limit: 1e9,
+            z_rate_share: 1e9,
             ..SafetySettings::default()
         };
         let mut layer = match SafetyLayer::new(&settings, &model, 3) {
@@ -678,14 +683,15 @@ fn layer_random_sequences_keep_tank_and_finiteness() {
                 })
                 .collect();
             let dec = layer.filter(&input(&model, &s, &obstacles, 20.0, 4.0, true));
+            layer.commit();
             let t = layer.telemetry();
             assert!(dec.z.iter().all(|x| x.is_finite()), "tick {tick}");
             assert!(t.tank >= settings.tank.delta, "tick {tick}: T = {}", t.tank);
-            if t.fallback != "shutdown" {
+            if t.fallback != Fallback::Shutdown {
                 assert!(t.k_applied >= settings.eps_k - 1e-12 && t.d_applied >= settings.eps_d - 1e-12, "{t:?}");
                 assert!(t.k_applied <= settings.k_max + 1e-9 && t.d_applied <= settings.d_max + 1e-9);
             }
-            solved += usize::from(t.qp_status == "Solved");
+            solved += usize::from(t.qp_status == QpStatus::Solved);
             min_tank = min_tank.min(t.tank);
             let json = match serde_json::to_string(t) {
                 Ok(j) => j,
@@ -726,14 +732,14 @@ fn telemetry_keys_equal_schema_properties() {
 
 #[test]
 fn settings_deserialize_validate_and_name_keys() {
-    let s: SafetySettings = match serde_json::from_str(r#"{"a_br": 2.0, "tank": {"initial": 0.5}, "infeasible": "slack", "obstacle_motion": "still"}"#) {
+    let s: SafetySettings = match serde_json::from_str(r#"{"a_br": 2.0, "tank": {"initial": 0.5}, "infeasible": "shutdown", "obstacle_motion": "still"}"#) {
         Ok(s) => s,
         Err(e) => panic!("{e}"),
     };
     assert_eq!(s.a_br, 2.0);
     assert_eq!(s.tank.initial, 0.5);
     assert_eq!(s.tank.delta, TankSettings::default().delta);
-    assert_eq!(s.infeasible, InfeasiblePolicy::Slack);
+    assert_eq!(s.infeasible, InfeasiblePolicy::Shutdown);
     assert!(s.validate().is_ok());
     assert!(serde_json::from_str::<SafetySettings>(r#"{"a_brr": 1.0}"#).is_err());
     assert!(serde_json::from_str::<SafetySettings>(r#"{"tank": {"min": 1.0}}"#).is_err());
