@@ -162,6 +162,54 @@ def compute_metrics(
         "controller_h_min": float(np.min(series["ctrl_h_min"])),
         "controller_h_min_t": float(t[int(np.argmin(series["ctrl_h_min"]))]),
     }
+    over = qd_ratio > 1.0
+    out["qd_limit_violation_ticks"] = int(np.count_nonzero(over.any(axis=1)))
+    out["speed_reflex_events"] = len(intervals(over.any(axis=1), t, t_end))
+    out["tip_speed_violation_ticks"] = int(np.count_nonzero(tip_speed > TIP_SPEED_LIMIT))
+    out.update(stiffness_metrics(series, t, dt))
+    if "manipulability" in series:
+        out["manipulability_min"] = float(np.min(series["manipulability"]))
+    return out
+
+
+#: The Panda's Cartesian speed limit (m/s).
+TIP_SPEED_LIMIT = 1.7
+#: k and d count as back to nominal within this fraction of it.
+RESTORED_TOL = 0.01
+
+
+def stiffness_metrics(series: dict[str, F64], t: F64, dt: float) -> dict[str, Any]:
+    """How the QP varied k_n and d_n and whether they came back (docs/metrics.md):
+    k_rate_max, d_rate_max (largest per-tick change of the applied values over dt), fallback_ticks,
+    stiffness_release_t (end of the last tick where a barrier row demanded action, None if none did),
+    stiffness_restored_t (from when on k and d stayed within 1 % of nominal to the end; None if they
+    are off at the end; 0 if they never left) and stiffness_restore_s (restored - release)."""
+    needed = ("k_n", "d_n", "dk_n", "dd_n")
+    if any(k not in series for k in needed):
+        return {}
+    k = series["k_n"] + series["dk_n"]
+    d = series["d_n"] + series["dd_n"]
+    out: dict[str, Any] = {
+        "k_rate_max": float(np.abs(np.diff(k)).max() / dt) if k.size > 1 else 0.0,
+        "d_rate_max": float(np.abs(np.diff(d)).max() / dt) if d.size > 1 else 0.0,
+    }
+    if "fallback_ticks" in series:
+        out["fallback_ticks"] = int(series["fallback_ticks"][-1])
+    off = (np.abs(series["dk_n"]) > RESTORED_TOL * np.abs(series["k_n"])) | (
+        np.abs(series["dd_n"]) > RESTORED_TOL * np.abs(series["d_n"]))
+    release = None
+    if "demanding" in series and np.any(series["demanding"]):
+        release = float(np.round(t[np.flatnonzero(series["demanding"])[-1]] + dt, 9))
+    if not np.any(off):
+        restored: float | None = 0.0
+    elif off[-1]:
+        restored = None
+    else:
+        restored = float(np.round(t[np.flatnonzero(off)[-1]] + dt, 9))
+    out["stiffness_release_t"] = release
+    out["stiffness_restored_t"] = restored
+    out["stiffness_restore_s"] = (max(0.0, restored - release) if restored is not None and release is not None
+                                  else None)
     return out
 
 
@@ -182,10 +230,39 @@ def _final_ratio(series: dict[str, F64], nominal: str, change: str) -> float | N
 def main_task_deviation(a: dict[str, F64], b: dict[str, F64]) -> tuple[float, float]:
     """Max over time of the true tip position (m) and orientation (rad) difference of two episodes
     of the same scenario (same ticks)."""
+    d = deviation_metrics(a, b)
+    return d["main_task_deviation_m"], d["main_task_deviation_rad"]
+
+
+#: Deviation against no_qp above which an episode is flagged with a cause (m).
+DEVIATION_FLAG_M = 0.005
+#: Manipulability below which a flagged deviation is put down to a near-singular posture.
+LOW_MANIPULABILITY = 0.02
+
+
+def deviation_metrics(a: dict[str, F64], b: dict[str, F64]) -> dict[str, Any]:
+    """main_task_deviation_m/_rad of episode a against b (no_qp), when the position deviation peaked
+    (main_task_deviation_t), a's manipulability then, and for a deviation above 5 mm its likely cause
+    (main_task_flag: "singular posture", "fallback" (a's fallback acted in the 0.5 s before) or
+    "posture" (the null-space posture differs, so the task tracks from another configuration))."""
     n = min(len(a["t"]), len(b["t"]))
     dp = np.linalg.norm(a["tip_position"][:n] - b["tip_position"][:n], axis=1)
     dr = quat_angle(a["tip_quat"][:n], b["tip_quat"][:n])
-    return float(dp.max()), float(dr.max())
+    i = int(np.argmax(dp))
+    manip = float(a["manipulability"][i]) if "manipulability" in a else None
+    flag = None
+    if dp[i] > DEVIATION_FLAG_M:
+        recent = slice(max(0, i - 500), i + 1)
+        fallback = "fallback_ticks" in a and a["fallback_ticks"][i] > a["fallback_ticks"][recent.start]
+        if manip is not None and manip < LOW_MANIPULABILITY:
+            flag = "singular posture"
+        elif fallback:
+            flag = "fallback"
+        else:
+            flag = "posture"
+    return {"main_task_deviation_m": float(dp.max()), "main_task_deviation_rad": float(dr.max()),
+            "main_task_deviation_t": float(a["t"][i]), "manipulability_at_deviation_max": manip,
+            "main_task_flag": flag}
 
 
 def json_ready(value: Any) -> Any:

@@ -74,15 +74,19 @@ SERIES: dict[str, tuple[str, str]] = {
     "k_n": ("/controller", "k_n"),
     "d_n": ("/controller", "d_n"),
     "q_mid_dist": ("/controller", "q_mid_dist"),
+    "demanding": ("/safety", "demanding_rows"),
+    "fallback_ticks": ("/safety", "fallback_ticks"),
+    "manipulability": ("/controller", "manipulability"),
 }
 
 #: Series the runner stores as booleans (the channel carries a count or a flag).
-BOOLEAN_SERIES = frozenset({"qp_active", "qp_infeasible", "torque_saturated", "rate_limited"})
+BOOLEAN_SERIES = frozenset({"qp_active", "qp_infeasible", "torque_saturated", "rate_limited", "demanding"})
 
 #: What `compute_metrics` reads (see nscbf.metrics).
 METRICS_SERIES = ("t", "q", "qd", "tip_position", "tip_quat", "ref_position", "ref_quat", "surface", "centre",
                   "closing", "contacts", "ctrl_h_min", "qp_active", "qp_infeasible", "tank",
-                  "torque_saturated", "rate_limited", "k_n", "d_n", "dk_n", "dd_n")
+                  "torque_saturated", "rate_limited", "k_n", "d_n", "dk_n", "dd_n", "demanding", "fallback_ticks",
+                  "manipulability")
 
 #: Metadata record with compute_metrics' parameters: a_br, safety_distance (JSON list), q_mid (JSON list).
 METRICS_RECORD = "metrics"

@@ -46,7 +46,7 @@ import nscbf
 from nscbf import scenario as scn
 from nscbf import visuals
 from nscbf.errors import EpisodeError, PlantError, ScenarioError
-from nscbf.metrics import barrier, compute_metrics, json_ready, main_task_deviation
+from nscbf.metrics import barrier, compute_metrics, deviation_metrics, json_ready
 from nscbf.recording import PARTIAL_SUFFIX
 from nscbf.signals import signals_deferred
 from nscbf.people import PartMotion, SphereCover, part_motion
@@ -182,14 +182,10 @@ def run_variants(sc: scn.Scenario, variants: Sequence[str], out_dir: str | Path 
         if with_baseline and res.error is None:
             if v == "no_qp":
                 baseline = res
-                dev_m, dev_rad = 0.0, 0.0
-            elif baseline is not None:
-                dev_m, dev_rad = main_task_deviation(res.series, baseline.series)
-            else:  # no_qp failed: nothing to compare against
+            if baseline is None:  # no_qp failed: nothing to compare against
                 results.append(res)
                 continue
-            res.metrics["main_task_deviation_m"] = dev_m
-            res.metrics["main_task_deviation_rad"] = dev_rad
+            res.metrics.update(deviation_metrics(res.series, baseline.series))
             if res.metrics_path is not None:
                 write_json_atomic(res.metrics_path, res.metrics)
         results.append(res)
@@ -346,7 +342,9 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
     error: str | None = None
     interrupted: KeyboardInterrupt | None = None
     done = 0
-    prev_active = prev_infeasible = False
+    prev_active = prev_infeasible = prev_tank_blocked = prev_over = False
+    qd_max = np.asarray(model.qd_max, dtype=float)
+    stop_on_reflex = sc.plant.reflex == "stop"
     wall0 = time.perf_counter()
     bar = tqdm(total=n, unit="tick", desc=f"{sc.name}/{variant}", disable=not progress or n < 2000,
                mininterval=0.5, leave=False)
@@ -400,8 +398,26 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
             if active != prev_active:
                 recorder.log(t, "info", "QP constraint active" if active else "QP constraint inactive")
             if infeasible != prev_infeasible:
-                recorder.log(t, "warning", "QP infeasible: fallback applied" if infeasible else "QP feasible again")
+                recorder.log(t, "warning", f"QP infeasible: fallback {tel['fallback']}" if infeasible
+                             else "QP feasible again")
             prev_active, prev_infeasible = active, infeasible
+            tank_blocked = bool(tel["tank_cannot_restore"])
+            if tank_blocked != prev_tank_blocked:
+                recorder.log(t, "warning" if tank_blocked else "info",
+                             f"the energy tank ({tel['tank']:.3f} J) cannot pay for restoring the null-space "
+                             f"stiffness (k = {tel['k_applied']:.3f} of {tel['k_n']:.3f} Nm/rad)" if tank_blocked
+                             else "the tank pays for the stiffness restoration again")
+            prev_tank_blocked = tank_blocked
+            speed_ratio = np.abs(qd) / qd_max
+            over = bool(np.any(speed_ratio > 1.0))
+            if over and not prev_over:
+                j = int(np.argmax(speed_ratio))
+                msg = (f"joint speed limit: {plant.joint_names[j]} at {abs(qd[j]):.3f} rad/s exceeds "
+                       f"{qd_max[j]:.3f} rad/s (the Panda's reflex would stop the robot)")
+                recorder.log(t, "error" if stop_on_reflex else "warning", msg)
+                if stop_on_reflex:
+                    raise EpisodeError(f"t = {t:.3f} s: {msg}; plant.reflex = \"stop\" ends the episode")
+            prev_over = over
 
             if live is not None and k % LIVE_PACE_EVERY == 0:
                 ahead = t / live.speed - (time.perf_counter() - wall0)
@@ -561,7 +577,8 @@ def _allocate(n: int, parts: int, links: int) -> dict[str, np.ndarray]:
         "qp_infeasible": np.zeros(n, dtype=bool), "tank": np.zeros(n),
         "torque_saturated": np.zeros(n, dtype=bool), "rate_limited": np.zeros(n, dtype=bool),
         "k_n": np.zeros(n), "d_n": np.zeros(n), "dk_n": np.zeros(n), "dd_n": np.zeros(n),
-        "q_d": np.zeros((n, 7)),
+        "q_d": np.zeros((n, 7)), "demanding": np.zeros(n, dtype=bool), "fallback_ticks": np.zeros(n, dtype=int),
+        "manipulability": np.zeros(n),
     }
 
 
@@ -585,8 +602,9 @@ def _store(s: dict[str, np.ndarray], k: int, plant: Plant, truth: dict[str, Any]
     s["tank"][k] = tel["tank"]
     s["torque_saturated"][k] = tel["torque_saturated"]
     s["rate_limited"][k] = tel["rate_limited"]
-    for key in ("k_n", "d_n", "dk_n", "dd_n", "q_d"):
+    for key in ("k_n", "d_n", "dk_n", "dd_n", "q_d", "fallback_ticks", "manipulability"):
         s[key][k] = tel[key]
+    s["demanding"][k] = tel["demanding_rows"] > 0
     return h
 
 

@@ -114,13 +114,21 @@ class SensorSpec:
 
 @dataclass(frozen=True)
 class PlantMismatch:
-    """How the simulated robot differs from the controller's nominal model (the plant only)."""
+    """How the simulated robot differs from the controller's nominal model (the plant only), and what it
+    does when a joint exceeds its speed limit (`reflex`: "log" counts and logs it on /log and goes on, so
+    that the metrics cover the whole episode; "stop" ends the episode with an error, as libfranka's reflex
+    stops the robot)."""
 
     payload_mass_kg: float = 0.0
     payload_com: tuple[float, float, float] = (0.0, 0.0, 0.0)  # in the flange frame panda_link8 (m)
     link_mass_scale: tuple[float, ...] = (1.0,) * 7  # panda_link1..7 mass and inertia factors
     joint_friction_nm: tuple[float, ...] = (0.0,) * 7  # MuJoCo frictionloss per joint (Nm)
     armature: tuple[float, ...] = (0.0,) * 7  # reflected rotor inertia per joint (kg m^2)
+    reflex: str = "log"  # one of REFLEXES
+
+
+#: `[plant] reflex`: what the plant does when a joint exceeds its speed limit (the Panda's reflex).
+REFLEXES = ("log", "stop")
 
 
 @dataclass(frozen=True)
@@ -521,7 +529,11 @@ def _sensor(ctx: _Ctx, raw: Any, part_names: list[str]) -> SensorSpec:
 
 def _plant(ctx: _Ctx, raw: Any) -> PlantMismatch:
     k = "plant"
-    ctx.table(raw, k, set(), {"payload_mass_kg", "payload_com", "link_mass_scale", "joint_friction_nm", "armature"})
+    ctx.table(raw, k, set(), {"payload_mass_kg", "payload_com", "link_mass_scale", "joint_friction_nm", "armature",
+                              "reflex"})
+    reflex = ctx.string(raw.get("reflex", "log"), f"{k}.reflex")
+    if reflex not in REFLEXES:
+        raise ctx.error(f"{k}.reflex", f"must be one of {', '.join(REFLEXES)}, got {reflex!r}")
 
     def per_joint(key: str, default: float, **bounds: float) -> tuple[float, ...]:
         v = raw.get(key, default)
@@ -536,6 +548,7 @@ def _plant(ctx: _Ctx, raw: Any) -> PlantMismatch:
         link_mass_scale=per_joint("link_mass_scale", 1.0, gt=0.0, le=10.0),
         joint_friction_nm=per_joint("joint_friction_nm", 0.0, ge=0.0, le=20.0),
         armature=per_joint("armature", 0.0, ge=0.0, le=1.0),
+        reflex=reflex,
     )
 
 

@@ -200,8 +200,8 @@ pub struct SafetyLayer {
     telemetry: SafetyTelemetry,
 }
 
-/// Two rows per joint: |qd_i| bounded (docs/safety.md "Joint speed rows").
-const SPEED_ROWS: usize = 14;
+/// Two rows per joint and two on v_N: |qd_i| and |v_N| bounded (docs/safety.md "Joint speed rows").
+const SPEED_ROWS: usize = 16;
 
 impl SafetyLayer {
     /// Builds the layer for `model` and at most `max_obstacles` points per tick: validates the settings,
@@ -445,15 +445,20 @@ impl SafetyLayer {
         let a_nom = b.mass_inv * (b.u_nominal - b.data.coriolis * b.qd);
         let qd_max = b.model.qd_max();
         let mut kept = 0;
-        for i in 0..7 {
-            let gain = input.z[i] / input.m_n;
+        // Rows 0..7: joint i, speed qd_i, its nominal acceleration a_nom_i, gain Z_i / M_N. Row 7: the
+        // null-space speed v_N = N qd, nominal N a_nom, gain N M^-1 N^T = 1 / M_N.
+        for i in 0..8 {
+            let (gain, speed, accel, limit) = if i < 7 {
+                (input.z[i] / input.m_n, b.qd[i], a_nom[i], s.speed_limit_fraction * qd_max[i])
+            } else {
+                (1.0 / input.m_n, b.v_n, b.n_t.dot(&a_nom), s.nullspace_speed_limit)
+            };
             let a = [gain * b.z_dq, -gain * b.v_n];
             if !(a[0].is_finite() && a[1].is_finite()) || (a[0] == 0.0 && a[1] == 0.0) {
                 continue;
             }
-            let limit = s.speed_limit_fraction * qd_max[i];
-            let up = s.speed_gamma * (limit - b.qd[i]) - a_nom[i];
-            let down = s.speed_gamma * (limit + b.qd[i]) + a_nom[i];
+            let up = s.speed_gamma * (limit - speed) - accel;
+            let down = s.speed_gamma * (limit + speed) + accel;
             if up.is_finite() && down.is_finite() {
                 self.qp_rows.push(QpRow { a, b: up.max(0.0), slack: 0.0 });
                 self.qp_rows.push(QpRow { a: [-a[0], -a[1]], b: down.max(0.0), slack: 0.0 });

@@ -113,6 +113,9 @@ pub struct SafetySettings {
     /// Joint speed rows in z: the QP may not drive |qd_i| above this fraction of the Panda's qd_max,i
     /// (the rest is the braking margin for what z cannot act on), in (0, 1].
     pub speed_limit_fraction: f64,
+    /// The null-space speed |v_N| the QP's variation may drive (rad/s), > 0: two more speed rows. A fast
+    /// self-motion perturbs the task through the Coriolis cross terms (tens of mm at 1.5 rad/s).
+    pub nullspace_speed_limit: f64,
     /// Rate of the joint speed rows (1/s), > 0: d|qd_i|/dt <= speed_gamma (limit - |qd_i|), so the limit
     /// is approached exponentially, never crossed by the QP's variation.
     pub speed_gamma: f64,
@@ -153,6 +156,7 @@ impl Default for SafetySettings {
             d_rate_limit: 2000.0,
             speed_limit_fraction: 0.9,
             speed_gamma: 20.0,
+            nullspace_speed_limit: 1.0,
             beta: 1.0,
             infeasible: InfeasiblePolicy::LeastViolation,
             slack_weight: 1e4,
@@ -225,6 +229,7 @@ impl SafetySettings {
             return Err(SettingsError::new("speed_limit_fraction", format!("must be in (0, 1], got {}", self.speed_limit_fraction)));
         }
         positive("speed_gamma", self.speed_gamma)?;
+        positive("nullspace_speed_limit", self.nullspace_speed_limit)?;
         positive("beta", self.beta)?;
         positive("slack_weight", self.slack_weight)?;
         self.solver.validate()
