@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from nscbf.metrics import barrier, compute_metrics, intervals, main_task_deviation
+from nscbf.metrics import barrier, compute_metrics, deviation_metrics, intervals, main_task_deviation, stiffness_metrics
 from nscbf.trajectory import quat_from_rpy
 
 DT = 0.001
@@ -84,3 +84,62 @@ def test_main_task_deviation() -> None:
     b["tip_quat"] = np.tile(quat_from_rpy([0.0, 0.0, 0.01]), (1000, 1))
     dm, drad = main_task_deviation(a, b)
     assert dm == pytest.approx(0.002) and drad == pytest.approx(0.01)
+
+
+def test_stiffness_metrics_release_restoration_and_rates() -> None:
+    # k dips from 10 to 2 and back: off the 1 % band on ticks 200..649, a row demands until tick 300.
+    n = 1000
+    t = np.arange(n) * DT
+    dk = np.zeros(n)
+    dk[200:600] = -8.0 * np.minimum(1.0, (np.arange(200, 600) - 199) / 10)
+    dk[600:650] = np.linspace(-8.0, -0.5, 50)
+    demanding = np.zeros(n, dtype=bool)
+    demanding[210:300] = True
+    fallback = np.cumsum((np.arange(n) >= 250) & (np.arange(n) < 260))
+    s = {"t": t, "k_n": np.full(n, 10.0), "d_n": np.full(n, 3.5), "dk_n": dk, "dd_n": np.zeros(n),
+         "demanding": demanding, "fallback_ticks": fallback}
+    m = stiffness_metrics(s, t, DT)
+    assert m["stiffness_release_t"] == pytest.approx(0.300)
+    assert m["stiffness_restored_t"] == pytest.approx(0.650)  # first tick inside the band for good
+    assert m["stiffness_restore_s"] == pytest.approx(0.350)
+    assert m["k_rate_max"] == pytest.approx(0.8 / DT)  # the ramp down, 0.8 per tick (the others are smaller)
+    assert m["d_rate_max"] == 0.0
+    assert m["fallback_ticks"] == 10
+    # never restored: off at the end; never varied: 0
+    s["dk_n"] = np.where(t > 0.2, -1.0, 0.0)
+    assert stiffness_metrics(s, t, DT)["stiffness_restored_t"] is None
+    s["dk_n"] = np.zeros(n)
+    s["demanding"] = np.zeros(n, dtype=bool)
+    m = stiffness_metrics(s, t, DT)
+    assert m["stiffness_restored_t"] == 0.0 and m["stiffness_release_t"] is None and m["stiffness_restore_s"] is None
+
+
+def test_speed_violations_are_counted_as_reflex_events() -> None:
+    s = series()
+    s["qd"] = s["qd"].copy()
+    s["qd"][100:110, 3] = 3.0   # above 2.175: one event of 10 ticks
+    s["qd"][500:502, 6] = -2.7  # above 2.61: a second event
+    qd_max = np.array([2.175] * 4 + [2.61] * 3)
+    m = compute_metrics(s, a_br=1.0, safety_distance=np.array([0.3, 0.3]), q_mid=np.zeros(7), dt=DT,
+                        tank_delta=0.01, qd_max=qd_max)
+    assert m["qd_limit_violation_ticks"] == 12 and m["speed_reflex_events"] == 2
+    assert m["qd_limit_ratio_max"] == pytest.approx(3.0 / 2.175)
+
+
+def test_deviation_flag_names_its_cause() -> None:
+    a, b = series(), series()
+    a["tip_position"] = a["tip_position"] + np.where(a["t"][:, None] > 0.6, [0.01, 0, 0], [0, 0, 0])
+    a["manipulability"] = np.full(a["t"].size, 0.05)
+    a["contacts"] = np.zeros(a["t"].size, dtype=int)
+    b["contacts"] = np.zeros(b["t"].size, dtype=int)
+    d = deviation_metrics(a, b)
+    assert d["main_task_deviation_m"] == pytest.approx(0.01) and d["main_task_flag"] == "posture"
+    assert d["main_task_deviation_t"] == pytest.approx(0.601)
+    a["fallback_ticks"] = np.cumsum(a["t"] > 0.55)
+    assert deviation_metrics(a, b)["main_task_flag"] == "fallback"
+    a["manipulability"][:] = 0.01
+    assert deviation_metrics(a, b)["main_task_flag"] == "singular posture"
+    b["contacts"][550] = 1
+    assert deviation_metrics(a, b)["main_task_flag"] == "contact"
+    a["tip_position"] = b["tip_position"] + [0.004, 0, 0]  # below 5 mm: no flag
+    assert deviation_metrics(a, b)["main_task_flag"] is None

@@ -103,6 +103,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(summary_table([r.metrics for r in results]))
         for r in results:
+            for w in episode_warnings(r.metrics):
+                print(f"warning: {r.variant}: {w}")
+        for r in results:
             print(f"wrote {r.mcap_path} and {r.metrics_path}")
     failed = [r for r in results if r.error is not None]
     for r in failed:
@@ -143,16 +146,44 @@ SUMMARY_COLUMNS = (
     ("variant", "variant", "{}"),
     ("steps", "steps", "{}"),
     ("wall_s", "wall s", "{:.2f}"),
-    ("task_error_final_m", "task err mm", "mm"),
+    ("task_error_max_m", "task err max mm", "mm"),
     ("q_mid_dist_max", "|q-q_mid| max", "{:.3f}"),
     ("h_min", "h_min", "{:.3f}"),
     ("h_min_t", "at s", "{:.3f}"),
     ("d_min_m", "D_min m", "{:.3f}"),
-    ("ttc_s", "TTC s", "{:.2f}"),
+    ("ttc_s", "TTC s", "ttc"),
     ("qp_infeasible_ticks", "infeasible", "{}"),
     ("contacts", "contacts", "{}"),
     ("main_task_deviation_m", "dev mm", "mm"),
 )
+
+
+#: A time-to-collision beyond this horizon (s) is shown as "–": nothing is closing in that matters.
+TTC_HORIZON_S = 10.0
+
+
+def episode_warnings(m: dict[str, Any]) -> list[str]:
+    """What the user must not miss in one episode's metrics (docs/metrics.md): speed limit violations,
+    reflexes, unrestored stiffness, time in the fallback, a flagged main-task deviation, contacts."""
+    out = []
+    dt = m["duration_s"] / m["steps"] if m.get("steps") else 0.0
+    if m.get("qd_limit_violation_ticks"):
+        out.append(f"joint speed above the Panda's limit on {m['qd_limit_violation_ticks']} ticks "
+                   f"(up to {m['qd_limit_ratio_max']:.2f} x qd_max; {m.get('speed_reflex_events', 0)} reflex events)")
+    if m.get("tip_speed_violation_ticks"):
+        out.append(f"tip speed above 1.7 m/s on {m['tip_speed_violation_ticks']} ticks "
+                   f"(up to {m['tip_speed_max_m_s']:.2f} m/s)")
+    if "stiffness_restored_t" in m and m["stiffness_restored_t"] is None:
+        k = m.get("k_n_final_ratio")
+        out.append("null-space stiffness not restored by the end" + (f" (k at {100 * k:.0f} % of nominal)" if k is not None else ""))
+    if m.get("fallback_ticks"):
+        out.append(f"the QP's fallback acted for {m['fallback_ticks'] * dt:.3f} s ({m['fallback_ticks']} ticks)")
+    if m.get("main_task_flag"):
+        out.append(f"main task deviated {1000 * m['main_task_deviation_m']:.1f} mm from no_qp at "
+                   f"t = {m['main_task_deviation_t']:.3f} s (cause: {m['main_task_flag']})")
+    if m.get("contacts"):
+        out.append(f"head-robot contact on {m['contacts']} ticks")
+    return out
 
 
 def summary_table(rows: Sequence[dict[str, Any]]) -> str:
@@ -163,8 +194,10 @@ def summary_table(rows: Sequence[dict[str, Any]]) -> str:
         cells = []
         for key, _, fmt in SUMMARY_COLUMNS:
             v = m.get(key)
-            if v is None:
-                cells.append("-")
+            if v is None or (fmt == "ttc" and v > TTC_HORIZON_S):
+                cells.append("–")
+            elif fmt == "ttc":
+                cells.append(f"{v:.2f}")
             elif fmt == "mm":
                 cells.append(f"{1000 * v:.3f}")
             else:

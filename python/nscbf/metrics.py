@@ -243,8 +243,10 @@ LOW_MANIPULABILITY = 0.02
 def deviation_metrics(a: dict[str, F64], b: dict[str, F64]) -> dict[str, Any]:
     """main_task_deviation_m/_rad of episode a against b (no_qp), when the position deviation peaked
     (main_task_deviation_t), a's manipulability then, and for a deviation above 5 mm its likely cause
-    (main_task_flag: "singular posture", "fallback" (a's fallback acted in the 0.5 s before) or
-    "posture" (the null-space posture differs, so the task tracks from another configuration))."""
+    (main_task_flag, checked in this order over the 0.5 s up to that instant: "contact" (the head touched
+    the robot in either episode: its push is no controller's doing), "singular posture" (manipulability
+    below 0.02), "fallback" (a's fallback acted) or "posture" (the null-space posture differs, so the task
+    tracks from another configuration))."""
     n = min(len(a["t"]), len(b["t"]))
     dp = np.linalg.norm(a["tip_position"][:n] - b["tip_position"][:n], axis=1)
     dr = quat_angle(a["tip_quat"][:n], b["tip_quat"][:n])
@@ -254,7 +256,10 @@ def deviation_metrics(a: dict[str, F64], b: dict[str, F64]) -> dict[str, Any]:
     if dp[i] > DEVIATION_FLAG_M:
         recent = slice(max(0, i - 500), i + 1)
         fallback = "fallback_ticks" in a and a["fallback_ticks"][i] > a["fallback_ticks"][recent.start]
-        if manip is not None and manip < LOW_MANIPULABILITY:
+        contact = any(np.any(np.asarray(e["contacts"][recent]) > 0) for e in (a, b) if "contacts" in e)
+        if contact:
+            flag = "contact"
+        elif manip is not None and manip < LOW_MANIPULABILITY:
             flag = "singular posture"
         elif fallback:
             flag = "fallback"

@@ -197,6 +197,7 @@ impl Controller {
             },
             z: &ns.z,
             dq: &dq,
+            spring_potential: saturated_spring_potential(z_dq, saturation),
             m_n: ns.m_n,
             k_n,
             d_n,
@@ -342,6 +343,16 @@ impl Controller {
         let mut data = RobotData::new(model);
         let settings = QDesiredSettings { max_iterations, ..QDesiredSettings::default() };
         Ok(solve_q_desired(model, &mut data, target, q_init, &settings))
+    }
+}
+
+/// Potential per unit stiffness of the spring whose force is k clamp(x, -x_s, x_s): x^2/2 inside the
+/// saturation, x_s |x| - x_s^2/2 beyond (its derivative is the saturated displacement).
+pub(crate) fn saturated_spring_potential(x: f64, x_s: f64) -> f64 {
+    if x.abs() <= x_s {
+        0.5 * x * x
+    } else {
+        x_s * x.abs() - 0.5 * x_s * x_s
     }
 }
 

@@ -24,7 +24,7 @@ use crate::error::ControlError;
 pub use alpha::PANDA_K_C;
 pub use barrier::BarrierRow;
 pub use qp::{QpRow, QpSolution, QpSolverSettings, QpStatus, TieredQp, TwoVarQp};
-pub use settings::{InfeasiblePolicy, ObstacleMotion, SafetySettings, TankSettings};
+pub use settings::{InfeasiblePolicy, ObstacleMotion, SafetySettings, TankPotential, TankSettings};
 pub use telemetry::{Fallback, PerCapsule, SafetyTelemetry, MAX_CAPSULES, SAFETY_TELEMETRY_SCHEMA};
 
 use barrier::{barrier_row, RowContext};
@@ -57,6 +57,8 @@ pub struct SafetyInput<'a> {
     pub z: &'a Vec7,
     /// dq = q_D - q.
     pub dq: &'a Vec7,
+    /// phi(Z dq): the saturated null-space spring's potential per unit stiffness (J per Nm/rad).
+    pub spring_potential: f64,
     /// Null-space inertia M_N = Z M Z^T.
     pub m_n: f64,
     /// Nominal null-space stiffness k_n.
@@ -195,6 +197,8 @@ pub struct SafetyLayer {
     slack_qp: TieredQp,
     state: LayerState,
     proposed: LayerState,
+    /// lo, hi of the last tick's box.
+    last_box: ([f64; 2], [f64; 2]),
     jac: Mat3x7,
     frame_jac: Mat6x7,
     telemetry: SafetyTelemetry,
@@ -236,6 +240,7 @@ impl SafetyLayer {
             slack_qp,
             state: LayerState::initial(settings),
             proposed: LayerState::initial(settings),
+            last_box: ([0.0; 2], [0.0; 2]),
             jac: Mat3x7::zeros(),
             frame_jac: Mat6x7::zeros(),
             telemetry: SafetyTelemetry::default(),
@@ -271,6 +276,17 @@ impl SafetyLayer {
     /// The last tick's barrier rows, one per (capsule, obstacle point) pair, capsule-major.
     pub fn rows(&self) -> &[BarrierRow] {
         &self.rows
+    }
+
+    /// The last tick's QP rows: the barrier rows, then the joint and null-space speed rows, then the tank
+    /// row (for tests and tools; empty before the first tick).
+    pub fn qp_rows(&self) -> &[QpRow] {
+        &self.qp_rows
+    }
+
+    /// The box on z of the last tick (positivity, bounds, rates).
+    pub fn last_box(&self) -> ([f64; 2], [f64; 2]) {
+        (self.last_box.0, self.last_box.1)
     }
 
     /// The settings in force.
@@ -344,12 +360,13 @@ impl SafetyLayer {
     pub fn filter(&mut self, input: &SafetyInput<'_>) -> SafetyDecision {
         let dropped = self.evaluate_barriers(&input.barrier);
         let bounds = self.bounds(input);
+        self.last_box = (bounds.lo, bounds.hi);
         let counts = self.build_rows(input, &bounds);
         let outcome = if input.apply_qp { self.solve_or_fall_back(input, &bounds) } else { Self::skipped() };
         let (z, repaired, fallback) = self.repair(input, &bounds, &outcome);
         let energy = bounds.tank.energy_after(z);
         // Energy above the cap is dropped, but what restoring the lowered stiffness would cost is kept.
-        let cap = self.settings.tank.max + bounds.tank.half_dq2 * (-z[0]).max(0.0);
+        let cap = self.settings.tank.max + bounds.tank.energy_per_k * (-z[0]).max(0.0);
         let st = &self.state;
         let infeasible_ticks = st.infeasible_ticks + u64::from(outcome.infeasible);
         let fallback_ticks = st.fallback_ticks + u64::from(fallback != Fallback::None);
@@ -374,7 +391,11 @@ impl SafetyLayer {
         let alpha = alpha::alpha(s.alpha_fraction, k_in, d_in, input.m_n, input.z.norm_squared(), s.k_c, z_dq.abs());
         let w = v_n - alpha * z_dq;
         let prev = [finite_or_zero(self.state.z[0]), finite_or_zero(self.state.z[1])];
-        let tank = TankTick::new(self.state.tank, prev[0], input.dq.norm_squared(), w, input.dt, d_n, s.tank.delta);
+        let energy_per_k = match s.tank.potential {
+            TankPotential::Spring => input.spring_potential,
+            TankPotential::Paper => 0.5 * input.dq.norm_squared(),
+        };
+        let tank = TankTick::new(self.state.tank, prev[0], energy_per_k, w, input.dt, d_n, s.tank.delta);
         let lo_static = [s.eps_k - k_n, s.eps_d - d_n];
         let d_stable = (s.damping_step_limit * input.m_n / input.dt).max(s.eps_d);
         let hi_static = [s.k_max - k_n, s.d_max.min(d_stable) - d_n];
@@ -513,34 +534,28 @@ impl SafetyLayer {
         out
     }
 
-    /// The least worst barrier violation: first min s (with a large weight on s) subject to
-    /// A' z - d_i s <= b' on the barrier rows and the speed rows, tank and box hard; then the plain QP
-    /// with the barrier rows relaxed by that s (the usual objective among the least-violating z). It
-    /// never brakes a null-space motion that raises h: braking would only lower dh/dt. If the first
-    /// stage fails, last tick's z is held (inside this tick's box; `repair` keeps the tank).
+    /// The least worst barrier violation (see [`least_violation`]); if its first stage fails, last
+    /// tick's z is held (inside this tick's box; `repair` keeps the tank).
     fn least_violation(&mut self, bounds: &Bounds, out: &mut Outcome) {
         let (lo, hi) = (bounds.lo, bounds.hi);
-        let first = self.slack_qp.solve(&self.qp_rows, lo, hi);
-        out.slack_status = QpStatus::of(&first);
-        out.iterations += first.iterations;
-        out.solves += first.calls;
-        out.solve_time_us += first.solve_time_us;
-        if !first.accepted() {
-            out.z = [bounds.prev[0].clamp(lo[0], hi[0].max(lo[0])), bounds.prev[1].clamp(lo[1], hi[1].max(lo[1]))];
-            out.fallback = Fallback::Hold;
-            return;
+        let lv = least_violation(&mut self.qp, &mut self.slack_qp, &self.qp_rows, &mut self.relaxed_rows, lo, hi);
+        out.slack_status = QpStatus::of(&lv.first);
+        for sol in [&lv.first, &lv.second] {
+            out.iterations += sol.iterations;
+            out.solves += sol.calls;
+            out.solve_time_us += sol.solve_time_us;
         }
-        // A hair above the first stage's s so that the relaxed problem is feasible to solver tolerance.
-        let s = first.s.max(0.0) * (1.0 + 1e-6) + 1e-9;
-        self.relaxed_rows.clear();
-        self.relaxed_rows.extend(self.qp_rows.iter().map(|r| QpRow { a: r.a, b: r.b + r.slack * s, slack: 0.0 }));
-        let second = self.qp.solve(&self.relaxed_rows, lo, hi);
-        out.iterations += second.iterations;
-        out.solves += second.calls;
-        out.solve_time_us += second.solve_time_us;
-        out.z = if second.accepted() { second.z } else { first.z };
-        out.slack = first.s;
-        out.fallback = Fallback::LeastViolation;
+        match lv.z {
+            Some(z) => {
+                out.z = z;
+                out.slack = lv.first.s;
+                out.fallback = Fallback::LeastViolation;
+            }
+            None => {
+                out.z = [bounds.prev[0].clamp(lo[0], hi[0].max(lo[0])), bounds.prev[1].clamp(lo[1], hi[1].max(lo[1]))];
+                out.fallback = Fallback::Hold;
+            }
+        }
     }
 
     /// The paper's safety shutdown of the null-space motion: spring off; the damper stays at least nominal
@@ -645,6 +660,57 @@ impl SafetyLayer {
         t.slack = out.slack;
         self.telemetry = t;
     }
+}
+
+/// The slack the second stage relaxes the rows by: a hair above the first stage's s, so that the relaxed
+/// problem is feasible although the first stage's s is exact only to the solver's tolerance.
+pub fn relaxed_slack(s: f64) -> f64 {
+    s.max(0.0) * (1.0 + 1e-4) + 1e-6
+}
+
+/// The two stages of the least-violation fallback and the z they give (None: the first stage failed).
+#[derive(Debug, Clone, Copy)]
+pub struct LeastViolation {
+    /// min w s^2 + 1/2 |W_z z|^2 with the rows' slack coefficients (w large: s first).
+    pub first: QpSolution,
+    /// The plain QP with every row relaxed by its slack coefficient times the first stage's s.
+    pub second: QpSolution,
+    /// The second stage's z, else the first's; None when the first stage has no accepted answer.
+    pub z: Option<[f64; 2]>,
+}
+
+/// The least worst violation of the rows that carry a slack coefficient c_i (the barrier rows, c_i = d_i:
+/// s is in m/s^2 of dh/dt), every other row and the box hard: first min s (the slack instance, its weight
+/// large), then the usual objective among the z that violate no row by more than that s. It never brakes a
+/// null-space motion that raises h: braking would only lower dh/dt, i.e. raise s. `scratch` holds the
+/// relaxed rows (capacity >= rows.len(), so nothing allocates).
+pub fn least_violation(
+    plain: &mut TieredQp,
+    slack: &mut TieredQp,
+    rows: &[QpRow],
+    scratch: &mut Vec<QpRow>,
+    lo: [f64; 2],
+    hi: [f64; 2],
+) -> LeastViolation {
+    let first = slack.solve(rows, lo, hi);
+    let unsolved = QpSolution {
+        status: clarabel::solver::SolverStatus::Unsolved,
+        z: [0.0; 2],
+        s: 0.0,
+        iterations: 0,
+        solve_time_us: 0.0,
+        trivial: false,
+        calls: 0,
+    };
+    if !first.accepted() {
+        return LeastViolation { first, second: unsolved, z: None };
+    }
+    let s = relaxed_slack(first.s);
+    scratch.clear();
+    scratch.extend(rows.iter().map(|r| QpRow { a: r.a, b: r.b + r.slack * s, slack: 0.0 }));
+    let second = plain.solve(scratch, lo, hi);
+    let z = if second.accepted() { second.z } else { first.z };
+    LeastViolation { first, second, z: Some(z) }
 }
 
 fn finite_or_zero(x: f64) -> f64 {

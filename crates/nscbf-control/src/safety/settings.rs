@@ -35,6 +35,19 @@ pub enum InfeasiblePolicy {
     Shutdown,
 }
 
+/// Which spring potential the tank's stiffness power P_K = k_dot dV/dk uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TankPotential {
+    /// V = k phi(Z dq), phi the potential of the saturated spring that (15) actually applies along Z
+    /// (default): x^2/2 for |x| <= x_s, x_s |x| - x_s^2/2 beyond.
+    #[default]
+    Spring,
+    /// V = k/2 |dq|^2 as in the paper's (18), (40), (42): it also charges the components of dq the
+    /// null-space spring never acts on, so restoring k after a far self-motion costs several times more.
+    Paper,
+}
+
 /// The energy tank of (38)-(43) (`[controller.safety.tank]`). Energy above `max` is not stored, except
 /// what restoring the stiffness the QP lowered would cost at the current |dq| (1/2 |dq|^2 max(-dk_n, 0)):
 /// that energy came out of the spring and is kept for giving it back (docs/safety.md "Recovery").
@@ -47,11 +60,13 @@ pub struct TankSettings {
     pub delta: f64,
     /// Cap (J): energy dissipated beyond it is not stored.
     pub max: f64,
+    /// `"spring"` (default) or `"paper"`.
+    pub potential: TankPotential,
 }
 
 impl Default for TankSettings {
     fn default() -> Self {
-        Self { initial: 2.0, delta: 0.01, max: 5.0 }
+        Self { initial: 2.0, delta: 0.01, max: 5.0, potential: TankPotential::Spring }
     }
 }
 

@@ -85,6 +85,7 @@ fn input<'a>(model: &'a RobotModel, s: &'a State, obstacles: &'a [Obstacle], k_n
         },
         z: &s.z,
         dq: &s.dq,
+        spring_potential: 0.5 * s.z.dot(&s.dq).powi(2),
         m_n: s.m_n,
         k_n,
         d_n,
@@ -658,7 +659,7 @@ fn layer_random_sequences_keep_tank_and_finiteness() {
     for policy in [InfeasiblePolicy::Shutdown, InfeasiblePolicy::LeastViolation] {
         let settings = SafetySettings {
             infeasible: policy,
-            tank: TankSettings { initial: 0.05, delta: 0.01, max: 0.2 },
+            tank: TankSettings { initial: 0.05, delta: 0.01, max: 0.2, ..TankSettings::default() },
             omega: 0.6,
             // Random states tick after tick: without rate limits, so that Clarabel sees unrelated problems.
             k_rate_limit: 1e9,
@@ -691,7 +692,7 @@ fn layer_random_sequences_keep_tank_and_finiteness() {
                 assert!(t.k_applied >= settings.eps_k - 1e-12 && t.d_applied >= settings.eps_d - 1e-12, "{t:?}");
                 assert!(t.k_applied <= settings.k_max + 1e-9 && t.d_applied <= settings.d_max + 1e-9);
             }
-            solved += usize::from(t.qp_status == QpStatus::Solved);
+            solved += usize::from(t.qp_status == QpStatus::Solved || t.slack_status == QpStatus::Solved);
             min_tank = min_tank.min(t.tank);
             let json = match serde_json::to_string(t) {
                 Ok(j) => j,
@@ -818,4 +819,197 @@ fn reduced_qp_gives_the_full_qps_z_on_random_instances_with_many_rows() {
     }
     assert!(compared > 200, "only {compared} feasible instances");
     eprintln!("reduced vs full QP: {compared} feasible instances agree; {reduced_more_than_once} needed more reduced solves");
+
+// ---------------------------------------------------------------------------------------------------
+// The least-violation fallback and the speed rows against exact enumeration; the tank against (38)-(43).
+
+/// Solves the 3x3 system [a0 a1 a2; ...] x = b by Cramer's rule; None when singular.
+fn solve3(m: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
+    let det = |m: [[f64; 3]; 3]| {
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    };
+    let d = det(m);
+    if d.abs() < 1e-12 {
+        return None;
+    }
+    let mut x = [0.0; 3];
+    for (k, xk) in x.iter_mut().enumerate() {
+        let mut mk = m;
+        for r in 0..3 {
+            mk[r][k] = b[r];
+        }
+        *xk = det(mk) / d;
+    }
+    Some(x)
+}
+
+/// Exact min s over {a_i z - c_i s <= b_i, lo <= z <= hi, s >= 0} by enumerating every vertex of the
+/// 3-D polyhedron (triples of active planes). None: infeasible.
+fn exact_min_slack(rows: &[QpRow], lo: [f64; 2], hi: [f64; 2]) -> Option<f64> {
+    let mut planes: Vec<([f64; 3], f64)> = rows.iter().map(|r| ([r.a[0], r.a[1], -r.slack], r.b)).collect();
+    planes.extend([
+        ([1.0, 0.0, 0.0], hi[0]),
+        ([-1.0, 0.0, 0.0], -lo[0]),
+        ([0.0, 1.0, 0.0], hi[1]),
+        ([0.0, -1.0, 0.0], -lo[1]),
+        ([0.0, 0.0, -1.0], 0.0),
+    ]);
+    let feasible = |x: [f64; 3]| {
+        planes.iter().all(|(a, b)| {
+            let n = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt().max(1e-300);
+            (a[0] * x[0] + a[1] * x[1] + a[2] * x[2] - b) / n <= 1e-9 * (1.0 + b.abs() / n)
+        })
+    };
+    let mut best: Option<f64> = None;
+    let n = planes.len();
+    for i in 0..n {
+        for j in i + 1..n {
+            for k in j + 1..n {
+                let (pi, pj, pk) = (planes[i], planes[j], planes[k]);
+                if let Some(x) = solve3([pi.0, pj.0, pk.0], [pi.1, pj.1, pk.1]) {
+                    if feasible(x) && best.is_none_or(|b| x[2] < b) {
+                        best = Some(x[2]);
+                    }
+                }
+            }
+        }
+    }
+    best
+}
+
+#[test]
+fn least_violation_matches_exact_enumeration() {
+    let mut rng = StdRng::seed_from_u64(21);
+    let settings = SafetySettings::default();
+    let (mut cases, mut worst_s, mut worst_obj) = (0, 0.0f64, 0.0f64);
+    for case in 0..1500 {
+        // 2-5 barrier-like rows with a slack coefficient (d_i in 0.15..0.6 m), 0-2 hard rows through the
+        // box (tank-like or speed-like), a box like the layer's.
+        let beta = 1.0;
+        let lo = [rng.random_range(-10.0..-0.1), rng.random_range(-3.4..-0.1)];
+        let hi = [rng.random_range(0.1..20.0), rng.random_range(0.1..50.0)];
+        let mut rows: Vec<QpRow> = (0..rng.random_range(2..=5))
+            .map(|_| QpRow { a: [rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0)], b: rng.random_range(-3.0..1.0), slack: rng.random_range(0.15..0.6) })
+            .collect();
+        for _ in 0..rng.random_range(0..=2) {
+            // hard rows satisfied at z = 0 (like the tank and the speed rows), so the problem stays feasible
+            rows.push(QpRow { a: [rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0)], b: rng.random_range(0.0..5.0), slack: 0.0 });
+        }
+        let cap = rows.len();
+        let mut plain = TieredQp::new(cap, beta, None, &settings.solver).unwrap_or_else(|e| panic!("{e}"));
+        let mut slack = TieredQp::new(cap, beta, Some(settings.slack_weight), &settings.solver).unwrap_or_else(|e| panic!("{e}"));
+        let mut scratch = Vec::with_capacity(cap);
+        let Some(s_exact) = exact_min_slack(&rows, lo, hi) else { continue };
+        let lv = least_violation(&mut plain, &mut slack, &rows, &mut scratch, lo, hi);
+        let z = lv.z.unwrap_or_else(|| panic!("case {case}: first stage failed: {:?}", lv.first.status));
+        cases += 1;
+        // s is the least worst violation up to the weighting's trade-off, never below it.
+        let s = lv.first.s;
+        assert!(s >= s_exact - 1e-6, "case {case}: s {s} below the exact minimum {s_exact}");
+        worst_s = worst_s.max((s - s_exact) / (1.0 + s_exact));
+        // z violates no slack row by more than s (beyond solver tolerance), no hard row, no box edge.
+        assert!(lv.second.accepted(), "case {case}: the relaxed plain QP must be feasible: {:?}", lv.second.status);
+        let s_relaxed = relaxed_slack(s);
+        for r in &rows {
+            let v = r.a[0] * z[0] + r.a[1] * z[1] - r.b - r.slack * s_relaxed;
+            assert!(v <= 1e-6 * (1.0 + r.b.abs()), "case {case}: row {r:?} violated by {v} at z {z:?}");
+        }
+        assert!(z[0] >= lo[0] - 1e-9 && z[0] <= hi[0] + 1e-9 && z[1] >= lo[1] - 1e-9 && z[1] <= hi[1] + 1e-9);
+        // And it is the least-cost z at that violation: the enumeration of the relaxed plain problem.
+        let mut relaxed: Vec<([f64; 2], f64)> = rows.iter().map(|r| (r.a, r.b + r.slack * s_relaxed)).collect();
+        relaxed.extend([([1.0, 0.0], hi[0]), ([-1.0, 0.0], -lo[0]), ([0.0, 1.0], hi[1]), ([0.0, -1.0], -lo[1])]);
+        if let Some((_, f_star)) = enumerate(&relaxed, beta, 1e-7) {
+            let f = 0.5 * (z[0] * z[0] + beta * beta * z[1] * z[1]);
+            worst_obj = worst_obj.max((f - f_star) / f_star.max(1.0));
+            assert!(f <= f_star + 1e-6 * f_star.max(1.0), "case {case}: objective {f} above the exact {f_star}");
+        }
+    }
+    println!("least violation: {cases} instances, worst (s - s*)/(1 + s*) {worst_s:.2e}, worst objective excess {worst_obj:.2e}");
+    assert!(cases > 1000);
+    assert!(worst_s < 1e-2, "the first stage's weighting trades s for |z| too much: {worst_s}");
+}
+
+#[test]
+fn speed_rows_bound_what_z_adds_to_joint_and_null_space_speeds() {
+    // Independent of the rows' shortcut M^-1 N^T = Z^T / M_N: the full qdd = M^-1 (u + N^T [Z dq, -v_N] z
+    // - C qd) at the applied z. Every joint and v_N must keep qdd <= max(gamma (limit - qd), qdd at z = 0)
+    // (and the mirror image), and z must be the exact optimum of all the tick's rows (enumeration).
+    let model = panda();
+    let settings = SafetySettings { k_rate_limit: 1e9, d_rate_limit: 1e9, z_rate_share: 1e9, ..SafetySettings::default() };
+    let mut layer = SafetyLayer::new(&settings, &model, 1).unwrap_or_else(|e| panic!("{e}"));
+    let mut rng = StdRng::seed_from_u64(23);
+    let (mut checked, mut binding) = (0, 0);
+    for tick in 0..1500 {
+        let q = random_q(&model, &mut rng);
+        let s = state(&model, q, random_vec7(&mut rng, 2.0), random_vec7(&mut rng, 1.0), random_vec7(&mut rng, 20.0));
+        let elbow = s.data.frame_poses[4].translation.vector;
+        let head = [Obstacle { position: elbow + random_vec3(&mut rng, 0.4), velocity: random_vec3(&mut rng, 1.0), radius: 0.1 }];
+        let inp = input(&model, &s, &head, rng.random_range(1.0..50.0), rng.random_range(0.5..10.0), true);
+        let dec = layer.filter(&inp);
+        if layer.telemetry().fallback != Fallback::None {
+            continue;
+        }
+        let z = dec.z;
+        let lever = s.z.dot(&s.dq);
+        let qdd_at = |z: [f64; 2]| s.mass_inv * (s.u + s.n_t * (lever * z[0] - s.v_n * z[1]) - s.data.coriolis * s.qd);
+        let (a0, a) = (qdd_at([0.0; 2]), qdd_at(z));
+        let (g, f) = (settings.speed_gamma, settings.speed_limit_fraction);
+        for i in 0..8 {
+            let (speed, acc0, acc, limit) = if i < 7 {
+                (s.qd[i], a0[i], a[i], f * model.qd_max()[i])
+            } else {
+                (s.v_n, s.n_t.dot(&a0), s.n_t.dot(&a), settings.nullspace_speed_limit)
+            };
+            let tol = 1e-6 * (1.0 + acc.abs());
+            assert!(acc <= (g * (limit - speed)).max(acc0) + tol, "tick {tick} row {i}: qdd {acc} > max({}, {acc0})", g * (limit - speed));
+            assert!(-acc <= (g * (limit + speed)).max(-acc0) + tol, "tick {tick} row {i}: -qdd {} > max({}, {})", -acc, g * (limit + speed), -acc0);
+            binding += usize::from((acc - (g * (limit - speed)).max(acc0)).abs() < 1e-6 || (acc + (g * (limit + speed)).max(-acc0)).abs() < 1e-6);
+        }
+        let (lo, hi) = layer.last_box();
+        let mut all: Vec<([f64; 2], f64)> = layer.qp_rows().iter().map(|r| (r.a, r.b)).collect();
+        all.extend([([1.0, 0.0], hi[0]), ([-1.0, 0.0], -lo[0]), ([0.0, 1.0], hi[1]), ([0.0, -1.0], -lo[1])]);
+        if let Some((_, f_star)) = enumerate(&all, settings.beta, 1e-9) {
+            let f = 0.5 * (z[0] * z[0] + settings.beta * settings.beta * z[1] * z[1]);
+            assert!((f - f_star).abs() <= 1e-7 * f_star.max(1.0), "tick {tick}: objective {f} vs exact {f_star}");
+        }
+        checked += 1;
+    }
+    println!("speed rows: {checked} ticks checked, {binding} rows binding");
+    assert!(checked > 100 && binding > 10, "{checked} checked, {binding} binding");
+}
+
+#[test]
+fn tank_follows_38_to_43_over_a_sequence() {
+    // (38): T(t_f) = T(t_s) + int P_D - int P_K, with (39) P_D = (d_n + dd_n)/2 |v_N - alpha Z dq|^2 and
+    // (40) P_K = k_dot/2 |dq|^2, integrated tick by tick (k_dot dt = dk(t_f) - dk(t_s)); and the row
+    // (41)-(43) equals T(t_f) >= delta. Written from the paper, not from tank.rs.
+    let mut rng = StdRng::seed_from_u64(29);
+    let dt = 1e-3;
+    let delta = 0.01;
+    let (mut t_paper, mut dk_prev) = (3.0, 0.0);
+    for _ in 0..5000 {
+        let (d_n, alpha): (f64, f64) = (rng.random_range(0.5..10.0), rng.random_range(0.0..2.0));
+        let dq = random_vec7(&mut rng, 1.0);
+        let (v_n, z_dq) = (rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+        let w = v_n - alpha * z_dq;
+        let z = [rng.random_range(-d_n.min(3.0)..3.0), rng.random_range(-0.5 * d_n..5.0)];
+        let tick = TankTick::new(t_paper, dk_prev, 0.5 * dq.dot(&dq), w, dt, d_n, delta);
+        let p_d = (d_n + z[1]) / 2.0 * w * w;
+        let p_k_dt = (z[0] - dk_prev) / 2.0 * dq.dot(&dq);
+        let t_next = t_paper + p_d * dt - p_k_dt;
+        assert!((tick.energy_after(z) - t_next).abs() <= 1e-12 * (1.0 + t_next.abs()));
+        // (42), (43) literally.
+        let a_t = [0.5 * dq.dot(&dq), -dt / 2.0 * w * w];
+        let b_t = d_n * dt / 2.0 * w * w + dk_prev / 2.0 * dq.dot(&dq) + t_paper - delta;
+        let row = tick.row();
+        assert!((row.a[0] - a_t[0]).abs() < 1e-15 && (row.a[1] - a_t[1]).abs() < 1e-15 && (row.b - b_t).abs() < 1e-12);
+        if (t_next - delta).abs() > 1e-9 {
+            assert_eq!(a_t[0] * z[0] + a_t[1] * z[1] <= b_t, t_next >= delta, "the row must say T(t_f) >= delta");
+        }
+        if t_next >= delta {
+            t_paper = t_next;
+            dk_prev = z[0];
+        }
+    }
 }
