@@ -191,7 +191,7 @@ fn solve_qp_instance<'py>(
         let sol = qp.solve(&qrows, [lo[0], lo[1]], [hi[0], hi[1]]);
         // Clarabel's status; an instance z = 0 solves (no Clarabel call) reports "Solved" too.
         let status = if sol.trivial { nscbf_control::safety::QpStatus::Solved } else { nscbf_control::safety::QpStatus::of(&sol) };
-        Ok((format!("{status:?}"), sol.z))
+        Ok((status.as_str().to_string(), sol.z))
     })
 }
 

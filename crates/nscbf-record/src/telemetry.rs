@@ -103,7 +103,7 @@ pub(crate) fn nominal(out: &mut proto::NominalTelemetry, ns: u64, tel: &NominalT
     out.z_dq = tel.z_dq as f32;
     out.v_n = tel.v_n as f32;
     out.m_n = tel.m_n as f32;
-    out.manipulability = tel.manipulability as f32;
+    out.manipulability = tel.manipulability;
     out.k_n = tel.k_n as f32;
     out.d_n = tel.d_n as f32;
     out.k_n_applied = tel.k_n_applied as f32;
@@ -118,6 +118,7 @@ pub(crate) fn nominal(out: &mut proto::NominalTelemetry, ns: u64, tel: &NominalT
     out.torque_saturated = tel.torque_saturated;
     out.rate_limited = tel.rate_limited;
     out.rank_deficient = tel.rank_deficient;
+    out.spring_saturated = tel.spring_saturated;
 }
 
 fn count(n: usize) -> u32 {
@@ -167,8 +168,8 @@ pub(crate) fn safety(
     out.d_applied = tel.d_applied;
     out.tank = tel.tank;
     out.alpha = tel.alpha as f32;
-    set_string(&mut out.qp_status, tel.qp_status);
-    set_string(&mut out.slack_status, tel.slack_status);
+    set_string(&mut out.qp_status, tel.qp_status.as_str());
+    set_string(&mut out.slack_status, tel.slack_status.as_str());
     out.almost_solved = tel.almost_solved;
     out.qp_active = tel.qp_active;
     out.active_rows = count(tel.active_rows);
@@ -177,11 +178,17 @@ pub(crate) fn safety(
     out.unsatisfiable_rows = count(tel.unsatisfiable_rows);
     out.infeasible = tel.infeasible;
     out.infeasible_ticks = tel.infeasible_ticks;
-    set_string(&mut out.fallback, tel.fallback);
+    set_string(&mut out.fallback, tel.fallback.as_str());
     out.repaired = tel.repaired;
     out.solve_time_us = tel.solve_time_us as f32;
     out.iterations = tel.iterations;
     out.slack = tel.slack as f32;
+    out.demanding_rows = count(tel.demanding_rows);
+    out.speed_rows = count(tel.speed_rows);
+    out.speed_rows_active = count(tel.speed_rows_active);
+    out.tank_cannot_restore = tel.tank_cannot_restore;
+    out.fallback_ticks = tel.fallback_ticks;
+    out.solves = tel.solves;
 }
 
 /// `/truth` (nscbf.Truth); per-link slices shorter than `links` leave the missing values NaN.

@@ -171,6 +171,26 @@ pub enum QpStatus {
 }
 
 impl QpStatus {
+    /// The name as recorded (the variant's name).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Unsolved => "Unsolved",
+            Self::Skipped => "Skipped",
+            Self::ZeroFeasible => "ZeroFeasible",
+            Self::Solved => "Solved",
+            Self::AlmostSolved => "AlmostSolved",
+            Self::PrimalInfeasible => "PrimalInfeasible",
+            Self::DualInfeasible => "DualInfeasible",
+            Self::AlmostPrimalInfeasible => "AlmostPrimalInfeasible",
+            Self::AlmostDualInfeasible => "AlmostDualInfeasible",
+            Self::MaxIterations => "MaxIterations",
+            Self::MaxTime => "MaxTime",
+            Self::NumericalError => "NumericalError",
+            Self::InsufficientProgress => "InsufficientProgress",
+            Self::CallbackTerminated => "CallbackTerminated",
+        }
+    }
+
     /// The status of a solution (ZeroFeasible when no solve was needed).
     pub fn of(sol: &QpSolution) -> Self {
         if sol.trivial {

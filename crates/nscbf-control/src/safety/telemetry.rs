@@ -20,6 +20,18 @@ pub enum Fallback {
     Shutdown,
 }
 
+impl Fallback {
+    /// The name as recorded (snake_case, as serialized).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::LeastViolation => "least_violation",
+            Self::Hold => "hold",
+            Self::Shutdown => "shutdown",
+        }
+    }
+}
+
 /// Most capsules a model may carry (the Panda has 8: link1..link7 and the hand).
 pub const MAX_CAPSULES: usize = 8;
 

@@ -1013,3 +1013,15 @@ fn tank_follows_38_to_43_over_a_sequence() {
         }
     }
 }
+
+#[test]
+fn recorded_names_equal_the_serialized_ones() {
+    use QpStatus::*;
+    for st in [Unsolved, Skipped, ZeroFeasible, Solved, AlmostSolved, PrimalInfeasible, DualInfeasible, AlmostPrimalInfeasible,
+               AlmostDualInfeasible, MaxIterations, MaxTime, NumericalError, InsufficientProgress, CallbackTerminated] {
+        assert_eq!(serde_json::to_value(st).ok(), Some(serde_json::Value::from(st.as_str())));
+    }
+    for f in [Fallback::None, Fallback::LeastViolation, Fallback::Hold, Fallback::Shutdown] {
+        assert_eq!(serde_json::to_value(f).ok(), Some(serde_json::Value::from(f.as_str())));
+    }
+}
