@@ -20,12 +20,15 @@ REPO = Path(__file__).resolve().parent.parent
 #: Long enough for the head to reach the elbow (t = 1.0 s in join_boxes) and the QP to act.
 DURATION = 1.5
 #: Metrics-file keys that the recording cannot reproduce (identity, wall clock) or that need two runs.
+#: What nscbf.metrics.deviation_metrics adds against the no_qp run.
+DEVIATION_KEYS = {"main_task_deviation_m", "main_task_deviation_rad", "main_task_deviation_t",
+                  "manipulability_at_deviation_max", "main_task_flag"}
 NOT_FROM_ONE_RECORDING = {"scenario", "variant", "seed", "scenario_file", "wall_s", "steps_per_wall_s", "links",
-                          "main_task_deviation_m", "main_task_deviation_rad", "error",
+                          "error",
                           # per (part, link) contacts and speeds, and the estimate at every tick: the
                           # recording keeps one part per link (/truth) and the estimate at 100 Hz (/people)
                           "parts", "contact_list", "contact_speed_max_m_s", "contact_speed_ratio_max",
-                          "contacts_forbidden", "estimate_error_max_m", "estimate_age_max_s"}
+                          "contacts_forbidden", "estimate_error_max_m", "estimate_age_max_s"} | DEVIATION_KEYS
 
 
 def _toml_value(v: Any) -> str:
@@ -195,7 +198,7 @@ def test_a_runner_recording_is_self_contained_and_every_channel_foxglove_readabl
     written = json.loads(episode.metrics_path.read_text())
     message = json.loads(last[2].data)
     assert message["qp_active_intervals"] == [{"start": a, "end": b} for a, b in written["qp_active_intervals"]]
-    for key in set(written) - {"qp_active_intervals", "main_task_deviation_m", "main_task_deviation_rad"}:
+    for key in set(written) - {"qp_active_intervals"} - DEVIATION_KEYS:
         assert message[key] == written[key], key
 
 
