@@ -166,3 +166,52 @@ def test_failing_episode_exits_1_and_logs_the_error(tmp_path: Path, capsys, monk
         logs = [Log.FromString(m.data) for _, ch, m in make_reader(f).iter_messages(topics=["/log"])]
     errors = [l.message for l in logs if l.level == Log.Level.ERROR]
     assert errors and "mjWARN_BADQACC" in errors[0], [l.message for l in logs]
+
+
+REFLEX_SCENE = BASE.replace("q0 = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8]",
+                            "q0 = [-1.4387, -1.0414, 1.3441, -2.1406, 1.0086, 1.6801, 0.3176]").replace(
+    "nullspace_stiffness = 10.0",
+    # a deliberately unsound null-space impedance (stiff, barely damped, no saturation) from a far start
+    "nullspace_stiffness = 40.0\nnullspace_damping = 1.0\nnullspace_velocity_limit = 1e6")
+
+
+@pytest.mark.parametrize("reflex", ["log", "stop"])
+def test_joint_speed_reflex_is_logged_counted_and_can_stop(tmp_path: Path, capsys, reflex: str) -> None:
+    text = REFLEX_SCENE.replace("[controller]", f'[plant]\nreflex = "{reflex}"\n\n[controller]')
+    text = text.replace("duration = 1.0", "duration = 0.2").replace("t = 0.5", "t = 0.1").replace("t = 1.0", "t = 0.2")
+    scenario = tmp_path / "reflex.toml"
+    scenario.write_text(text)
+    code, out, err = run_cli(["run", str(scenario), "--out", str(tmp_path), "--variant", "no_qp"], capsys)
+    metrics = json.loads((tmp_path / "tiny.metrics.json").read_text())
+    assert metrics["qd_limit_violation_ticks"] >= 1 and metrics["speed_reflex_events"] >= 1
+    assert "warning: no_qp: joint speed above the Panda's limit" in out
+    if reflex == "stop":
+        assert code == 1 and "joint speed limit: panda_joint" in err and 'plant.reflex = "stop"' in err
+        assert metrics["qd_limit_violation_ticks"] == 1  # it ended at the first violating tick
+    else:
+        assert code == 0, err
+        assert metrics["steps"] == 200
+
+
+def test_summary_shows_max_task_error_and_a_dash_beyond_the_ttc_horizon() -> None:
+    from nscbf.cli import TTC_HORIZON_S, summary_table
+    rows = [{"variant": "ns_qp", "task_error_max_m": 0.031, "task_error_final_m": 0.0, "ttc_s": 1_749_341.0},
+            {"variant": "no_qp", "task_error_max_m": 0.001, "ttc_s": 0.37}, {"variant": "no_ns", "ttc_s": None}]
+    lines = summary_table(rows).splitlines()
+    assert "task err max mm" in lines[0]
+    assert "31.000" in lines[2] and "1749341" not in lines[2] and "–" in lines[2]
+    assert "0.37" in lines[3]
+    assert TTC_HORIZON_S == 10.0
+
+
+def test_episode_warnings_name_what_went_wrong() -> None:
+    from nscbf.cli import episode_warnings
+    m = {"duration_s": 6.0, "steps": 6000, "qd_limit_violation_ticks": 3, "qd_limit_ratio_max": 1.2,
+         "speed_reflex_events": 1, "stiffness_restored_t": None, "k_n_final_ratio": 0.5, "fallback_ticks": 250,
+         "main_task_flag": "fallback", "main_task_deviation_m": 0.012, "main_task_deviation_t": 2.5, "contacts": 0}
+    w = "\n".join(episode_warnings(m))
+    assert "3 ticks (up to 1.20 x qd_max; 1 reflex events)" in w
+    assert "not restored by the end (k at 50 % of nominal)" in w
+    assert "fallback acted for 0.250 s (250 ticks)" in w
+    assert "12.0 mm from no_qp at t = 2.500 s (cause: fallback)" in w
+    assert episode_warnings({"duration_s": 1.0, "steps": 1000, "stiffness_restored_t": 0.0}) == []

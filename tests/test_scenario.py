@@ -169,3 +169,13 @@ def test_broken_urdf_is_a_scenario_error(tmp_path: Path) -> None:
     sc = scn.load(write(tmp_path, edit(f'urdf = "{URDF}"', 'urdf = "broken.urdf"')))
     with pytest.raises(ScenarioError, match=rf"^{tmp_path}/s.toml: robot.urdf: "):
         scn.load_model(sc)
+
+
+def test_plant_reflex_is_checked(tmp_path: Path) -> None:
+    sc = scn.load(write(tmp_path, BASE.replace("[controller]", '[plant]\nreflex = "stop"\n\n[controller]')))
+    assert sc.plant.reflex == "stop"
+    assert scn.load(write(tmp_path, BASE)).plant.reflex == "log"
+    with pytest.raises(ScenarioError, match=r"plant\.reflex: must be one of log, stop"):
+        scn.load(write(tmp_path, BASE.replace("[controller]", '[plant]\nreflex = "halt"\n\n[controller]')))
+    with pytest.raises(ScenarioError, match=r"plant\.brake: unknown key"):
+        scn.load(write(tmp_path, BASE.replace("[controller]", '[plant]\nbrake = 1\n\n[controller]')))

@@ -408,11 +408,15 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
                              f"stiffness (k = {tel['k_applied']:.3f} of {tel['k_n']:.3f} Nm/rad)" if tank_blocked
                              else "the tank pays for the stiffness restoration again")
             prev_tank_blocked = tank_blocked
-            speed_ratio = np.abs(qd) / qd_max
+
+            done = k + 1  # tick k is recorded: it counts even if integrating it fails
+            # the Panda's reflex, on the true joint speeds (a torque above its limit is refused by plant.step)
+            true_qd = series["qd"][k]
+            speed_ratio = np.abs(true_qd) / qd_max
             over = bool(np.any(speed_ratio > 1.0))
             if over and not prev_over:
                 j = int(np.argmax(speed_ratio))
-                msg = (f"joint speed limit: {plant.joint_names[j]} at {abs(qd[j]):.3f} rad/s exceeds "
+                msg = (f"joint speed limit: {plant.joint_names[j]} at {abs(true_qd[j]):.3f} rad/s exceeds "
                        f"{qd_max[j]:.3f} rad/s (the Panda's reflex would stop the robot)")
                 recorder.log(t, "error" if stop_on_reflex else "warning", msg)
                 if stop_on_reflex:
@@ -423,7 +427,6 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
                 ahead = t / live.speed - (time.perf_counter() - wall0)
                 if ahead > 0:
                     time.sleep(ahead)  # paced to real time x speed for the live view
-            done = k + 1  # tick k is recorded: it counts even if integrating it fails
             plant.step(tau)
             if k % 100 == 99:
                 bar.update(100)
