@@ -66,7 +66,10 @@ pub struct TankSettings {
 
 impl Default for TankSettings {
     fn default() -> Self {
-        Self { initial: 2.0, delta: 0.01, max: 5.0, potential: TankPotential::Spring }
+        // Sized for recovery: restoring k_n = 10 from eps_k costs phi(Z dq) 9.9 <= x_s |Z dq| 9.9 with the
+        // spring's saturation x_s = 0.175 rad and |Z dq| <= 3 rad in the workspace, about 5 J; the tank
+        // starts with that and may hold one more (docs/safety.md "Energy tank").
+        Self { initial: 5.0, delta: 0.01, max: 10.0, potential: TankPotential::Spring }
     }
 }
 

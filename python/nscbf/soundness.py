@@ -1,0 +1,129 @@
+"""`python -m nscbf.soundness DIR [DIR ...]`: the soundness criteria of issue 8 from campaign folders
+(`nscbf campaign run` on scenarios/families/assembly_cell.toml, variants ns_qp and no_qp), one column per
+folder, as the Markdown table of docs/soundness.md.
+
+Episodes are paired by index; a pair counts only when both variants ran without error. Criteria:
+- joint speed: episodes with qd_limit_ratio_max > 1 (the Panda's qd_max), per variant, in all episodes and
+  in those where the head never touched the robot (the scripted head is a kinematic body: MuJoCo's
+  contact pushes the arm as hard as it takes, which no controller setting can bound);
+- tip speed: episodes with tip_speed_max_m_s > 1.7 m/s, per variant, likewise;
+- worse than nothing: ns_qp's h_min below no_qp's by more than 0.01 m/s and its d_min_m below no_qp's by
+  more than 2 mm;
+- stiffness restored at the end (k and d of ns_qp within 1 % of nominal, k_n_final_ratio/d_n_final_ratio;
+  the family's head leaves at least 1.5 s before the end), and within 2 s of the last demanding row
+  (stiffness_restore_s <= 2, where the folder has it);
+- main task: ns_qp's deviation against no_qp <= 2 mm and 0.02 rad; above 5 mm, and of those flagged with
+  a cause (main_task_flag, where the folder has it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+import pyarrow.parquet as pq
+
+RESTORED_TOL = 0.01
+
+
+def pairs(folder: Path) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    """(ns_qp row, no_qp row) per episode index where both ran without error."""
+    rows = pq.read_table(folder / "results.parquet").to_pylist()
+    by: dict[str, dict[int, dict[str, Any]]] = {"ns_qp": {}, "no_qp": {}}
+    for r in rows:
+        if r.get("variant") in by and not r.get("error"):
+            by[r["variant"]][int(r["index"])] = r
+    return [(by["ns_qp"][i], by["no_qp"][i]) for i in sorted(set(by["ns_qp"]) & set(by["no_qp"]))]
+
+
+def _num(r: dict[str, Any], key: str) -> float | None:
+    v = r.get(key)
+    return None if v is None or (isinstance(v, float) and math.isnan(v)) else float(v)
+
+
+def _pct(k: int, n: int) -> str:
+    return f"{k} / {n} ({100 * k / n:.1f} %)" if n else "–"
+
+
+def _contact_in(p: list[tuple[dict[str, Any], dict[str, Any]]], a: dict[str, Any]) -> bool:
+    """Whether a's no_qp partner had a head contact."""
+    return any(x is a and bool(b.get("contacts")) for x, b in p)
+
+
+def criteria(folder: Path) -> dict[str, str]:
+    p = pairs(folder)
+    n = len(p)
+    out: dict[str, str] = {"episodes (pairs ns_qp, no_qp)": str(n)}
+    for v, idx in (("ns_qp", 0), ("no_qp", 1)):
+        free = [x for x in p if not x[idx].get("contacts")]
+        for label, key, limit in (("joint speed > qd_max", "qd_limit_ratio_max", 1.0),
+                                  ("tip speed > 1.7 m/s", "tip_speed_max_m_s", 1.7)):
+            out[f"{v}: {label}"] = _pct(sum((_num(x[idx], key) or 0) > limit for x in p), n)
+            out[f"{v}: {label}, episodes without contact"] = _pct(sum((_num(x[idx], key) or 0) > limit for x in free),
+                                                                  len(free))
+    worse = sum(_num(a, "h_min") < _num(b, "h_min") - 0.01 and _num(a, "d_min_m") < _num(b, "d_min_m") - 0.002
+                for a, b in p)
+    out["ns_qp worse than no_qp (h_min by > 0.01 and D_min by > 2 mm)"] = _pct(worse, n)
+    out["ns_qp h_min < no_qp h_min - 0.01"] = _pct(sum(_num(a, "h_min") < _num(b, "h_min") - 0.01 for a, b in p), n)
+    out["ns_qp h_min > no_qp h_min + 0.01"] = _pct(sum(_num(a, "h_min") > _num(b, "h_min") + 0.01 for a, b in p), n)
+
+    def restored(a: dict[str, Any]) -> bool:
+        k, d = _num(a, "k_n_final_ratio"), _num(a, "d_n_final_ratio")
+        return k is not None and d is not None and abs(k - 1) <= RESTORED_TOL and abs(d - 1) <= RESTORED_TOL
+    out["ns_qp: k, d restored at the end"] = _pct(sum(restored(a) for a, _ in p), n)
+    if p and "stiffness_restore_s" in p[0][0]:
+        released = [a for a, _ in p if _num(a, "stiffness_release_t") is not None]
+        ok = sum((_num(a, "stiffness_restore_s") is not None and _num(a, "stiffness_restore_s") <= 2.0) for a in released)
+        out["ns_qp: restored within 2 s of the last demanding row"] = _pct(ok, len(released))
+    dev = [(_num(a, "main_task_deviation_m"), _num(a, "main_task_deviation_rad"), a) for a, _ in p]
+    dev = [d for d in dev if d[0] is not None]
+    out["ns_qp: deviation <= 2 mm and 0.02 rad"] = _pct(sum(m <= 0.002 and r <= 0.02 for m, r, _ in dev), len(dev))
+    big = [a for m, _, a in dev if m > 0.005]
+    out["ns_qp: deviation > 5 mm"] = _pct(len(big), len(dev))
+    free = [(m, r) for m, r, a in dev if not a.get("contacts") and not _contact_in(p, a)]
+    out["ns_qp: deviation <= 2 mm and 0.02 rad, episodes without contact"] = _pct(
+        sum(m <= 0.002 and r <= 0.02 for m, r in free), len(free))
+    out["ns_qp: deviation > 5 mm, episodes without contact"] = _pct(sum(m > 0.005 for m, _ in free), len(free))
+    if p and "main_task_flag" in p[0][0]:
+        causes: dict[str, int] = {}
+        for a in big:
+            causes[str(a.get("main_task_flag"))] = causes.get(str(a.get("main_task_flag")), 0) + 1
+        out["  of which flagged, by cause"] = ", ".join(f"{k}: {v}" for k, v in sorted(causes.items())) or "–"
+    hs = sorted(_num(a, "h_min") for a, _ in p)
+    hn = sorted(_num(b, "h_min") for _, b in p)
+    if n:
+        out["median h_min ns_qp / no_qp (m/s)"] = f"{hs[n // 2]:.3f} / {hn[n // 2]:.3f}"
+        infeasible = [(_num(a, "qp_infeasible_ticks") or 0) for a, _ in p]
+        out["ns_qp: mean infeasible ticks"] = f"{sum(infeasible) / n:.0f}"
+    return out
+
+
+def table(folders: Sequence[Path], names: Sequence[str]) -> str:
+    cols = [criteria(f) for f in folders]
+    keys = list(dict.fromkeys(k for c in cols for k in c))
+    lines = ["| criterion | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    lines += ["| " + k + " | " + " | ".join(c.get(k, "–") for c in cols) + " |" for k in keys]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m nscbf.soundness", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("folders", nargs="+", type=Path, metavar="DIR", help="campaign folders (results.parquet)")
+    parser.add_argument("--names", help="comma-separated column names (default: the folder names)")
+    args = parser.parse_args(argv)
+    names = args.names.split(",") if args.names else [f.name for f in args.folders]
+    if len(names) != len(args.folders):
+        parser.error("--names: one name per folder")
+    for f in args.folders:
+        if not (f / "results.parquet").is_file():
+            parser.error(f"{f}: no results.parquet (run `nscbf campaign run` first)")
+    print(table(args.folders, names))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
