@@ -8,7 +8,7 @@ export PATH := $(abspath $(VENV))/bin:$(PATH)
 OUT ?= recordings
 SCENARIO ?= scenarios/join_boxes.toml
 
-.PHONY: setup build run test test-rs test-py check bench traces fuzz clean
+.PHONY: setup build run test test-rs test-py check campaign-slice bench traces fuzz clean
 
 setup: build
 
@@ -24,8 +24,10 @@ build: $(VENV)/.deps
 run: setup
 	$(VENV)/bin/nscbf run $(SCENARIO) --out $(OUT)
 
-# `check` runs every shipped scenario against its expectations and baselines (the regression gate).
-test: setup test-rs test-py check
+# `check` runs every shipped scenario against its expectations and baselines (the regression gate);
+# `campaign-slice` 50 short randomized episodes of the assembly cell against the soundness thresholds in
+# the slice family's [expect] (docs/soundness.md).
+test: setup test-rs test-py check campaign-slice
 
 test-rs:
 	cargo test --workspace --release --locked
@@ -35,6 +37,12 @@ test-py: setup
 
 check: setup
 	$(VENV)/bin/nscbf check --quiet
+
+SLICE_DIR := target/campaign-slice
+campaign-slice: setup
+	rm -rf $(SLICE_DIR)
+	$(VENV)/bin/nscbf campaign run tests/data/assembly_cell_slice.toml --episodes 50 --out $(SLICE_DIR) --quiet
+	$(VENV)/bin/nscbf campaign report --check $(SLICE_DIR)
 
 # Controller traces for the Rust tick timer (crates/nscbf-control/benches/tick_trace.rs), rewritten every
 # time: the timer checks that its replay commands the recorded torque, which only holds for this build.
