@@ -1,6 +1,7 @@
 """`python -m nscbf.soundness DIR [DIR ...]`: the soundness criteria of issue 8 from campaign folders
 (`nscbf campaign run` on scenarios/families/assembly_cell.toml, variants ns_qp and no_qp), one column per
-folder, as the Markdown table of docs/soundness.md.
+folder, as the Markdown table of docs/soundness.md. `python -m nscbf.soundness --mechanisms SCENARIO`:
+what each of issue 8's mechanisms costs on one scenario (ns_qp and no_qp with that mechanism off).
 
 Episodes are paired by index; a pair counts only when both variants ran without error. Criteria:
 - joint speed: episodes with qd_limit_ratio_max > 1 (the Panda's qd_max), per variant, in all episodes and
@@ -10,8 +11,9 @@ Episodes are paired by index; a pair counts only when both variants ran without 
 - worse than nothing: ns_qp's h_min below no_qp's by more than 0.01 m/s and its d_min_m below no_qp's by
   more than 2 mm;
 - stiffness restored at the end (k and d of ns_qp within 1 % of nominal, k_n_final_ratio/d_n_final_ratio;
-  the family's head leaves at least 1.5 s before the end), and within 2 s of the last demanding row
-  (stiffness_restore_s <= 2, where the folder has it);
+  the family's head leaves 2 s before the end), and within 2 s of the last demanding row
+  (stiffness_restore_s <= 2, where the folder has it) in the episodes where that row was at least 2 s
+  before the end;
 - main task: ns_qp's deviation against no_qp <= 2 mm and 0.02 rad; above 5 mm, and of those flagged with
   a cause (main_task_flag, where the folder has it).
 """
@@ -23,6 +25,9 @@ import math
 import sys
 from pathlib import Path
 from typing import Any, Sequence
+
+import copy
+import dataclasses
 
 import pyarrow.parquet as pq
 
@@ -75,9 +80,11 @@ def criteria(folder: Path) -> dict[str, str]:
         return k is not None and d is not None and abs(k - 1) <= RESTORED_TOL and abs(d - 1) <= RESTORED_TOL
     out["ns_qp: k, d restored at the end"] = _pct(sum(restored(a) for a, _ in p), n)
     if p and "stiffness_restore_s" in p[0][0]:
-        released = [a for a, _ in p if _num(a, "stiffness_release_t") is not None]
+        # the head left (no row demanded anything) at least 2 s before the end
+        released = [a for a, _ in p if _num(a, "stiffness_release_t") is not None
+                    and _num(a, "stiffness_release_t") <= (_num(a, "duration_s") or math.inf) - 2.0]
         ok = sum((_num(a, "stiffness_restore_s") is not None and _num(a, "stiffness_restore_s") <= 2.0) for a in released)
-        out["ns_qp: restored within 2 s of the last demanding row"] = _pct(ok, len(released))
+        out["ns_qp: restored within 2 s, episodes where no row demands during the last 2 s"] = _pct(ok, len(released))
     dev = [(_num(a, "main_task_deviation_m"), _num(a, "main_task_deviation_rad"), a) for a, _ in p]
     dev = [d for d in dev if d[0] is not None]
     out["ns_qp: deviation <= 2 mm and 0.02 rad"] = _pct(sum(m <= 0.002 and r <= 0.02 for m, r, _ in dev), len(dev))
@@ -109,12 +116,61 @@ def table(folders: Sequence[Path], names: Sequence[str]) -> str:
     return "\n".join(lines)
 
 
+#: Each mechanism and the [controller] settings that switch it off (the paper's behaviour where it has one).
+MECHANISMS_OFF: dict[str, dict[str, Any]] = {
+    "none (defaults)": {},
+    "saturated null-space spring": {"nullspace_velocity_limit": 1e6},
+    "joint and null-space speed rows": {"safety": {"speed_limit_fraction": 1.0, "speed_gamma": 1e6,
+                                                   "nullspace_speed_limit": 1e6}},
+    "least-violation fallback (-> shutdown)": {"safety": {"infeasible": "shutdown"}},
+    "k and d rate limits": {"safety": {"k_rate_limit": 1e9, "d_rate_limit": 1e9}},
+    "tank: spring potential, 5 J / 10 J (-> paper, 1 J / 2 J)": {
+        "safety": {"tank": {"potential": "paper", "initial": 1.0, "max": 2.0}}},
+}
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for k, v in extra.items():
+        out[k] = _merge(out.get(k, {}), v) if isinstance(v, dict) else v
+    return out
+
+
+def mechanism_costs(scenario: Path) -> str:
+    """A Markdown table: per mechanism switched off, ns_qp's h_min, D_min, deviation against no_qp,
+    infeasible ticks, max joint speed ratio, stiffness_restored_t, and no_qp's h_min and speed ratio."""
+    from nscbf import scenario as scn
+    from nscbf.runner import run_variants
+
+    sc = scn.load(scenario)
+    lines = ["| mechanism off | ns_qp h_min | ns_qp D_min (m) | deviation (mm) | infeasible ticks | ns_qp qd/qd_max | "
+             "stiffness restored (s) | no_qp h_min | no_qp qd/qd_max |", "|---|" + "---|" * 8]
+    for name, off in MECHANISMS_OFF.items():
+        variant = dataclasses.replace(sc, controller=_merge(scn._thaw(sc.controller), off))
+        res = {r.variant: r for r in run_variants(variant, ["no_qp", "ns_qp"], None, progress=False, record=False)}
+        a, b = res["ns_qp"].metrics, res["no_qp"].metrics
+        restored = a.get("stiffness_restored_t")
+        lines.append(f"| {name} | {a['h_min']:.3f} | {a['d_min_m']:.3f} | {1e3 * a['main_task_deviation_m']:.2f} | "
+                     f"{a['qp_infeasible_ticks']} | {a['qd_limit_ratio_max']:.2f} | "
+                     f"{'never' if restored is None else f'{restored:.2f}'} | {b['h_min']:.3f} | {b['qd_limit_ratio_max']:.2f} |")
+    return "\n".join(lines)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m nscbf.soundness", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("folders", nargs="+", type=Path, metavar="DIR", help="campaign folders (results.parquet)")
+    parser.add_argument("folders", nargs="*", type=Path, metavar="DIR", help="campaign folders (results.parquet)")
+    parser.add_argument("--mechanisms", type=Path, metavar="SCENARIO",
+                        help="instead: the cost of each mechanism on this scenario (runs it 12 times)")
     parser.add_argument("--names", help="comma-separated column names (default: the folder names)")
     args = parser.parse_args(argv)
+    if args.mechanisms is not None:
+        if not args.mechanisms.is_file():
+            parser.error(f"--mechanisms: no such file: {args.mechanisms}")
+        print(mechanism_costs(args.mechanisms))
+        return 0
+    if not args.folders:
+        parser.error("give campaign folders, or --mechanisms SCENARIO")
     names = args.names.split(",") if args.names else [f.name for f in args.folders]
     if len(names) != len(args.folders):
         parser.error("--names: one name per folder")
