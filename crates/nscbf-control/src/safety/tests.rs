@@ -819,6 +819,7 @@ fn reduced_qp_gives_the_full_qps_z_on_random_instances_with_many_rows() {
     }
     assert!(compared > 200, "only {compared} feasible instances");
     eprintln!("reduced vs full QP: {compared} feasible instances agree; {reduced_more_than_once} needed more reduced solves");
+}
 
 // ---------------------------------------------------------------------------------------------------
 // The least-violation fallback and the speed rows against exact enumeration; the tank against (38)-(43).
