@@ -50,6 +50,7 @@ fn bench(c: &mut Criterion) {
             },
             z: &z,
             dq: &dq,
+            spring_potential: 0.5 * z.dot(&dq).powi(2),
             m_n,
             k_n: 20.0,
             d_n: 4.0,
@@ -60,7 +61,7 @@ fn bench(c: &mut Criterion) {
         };
         layer.filter(&input);
         let t = layer.telemetry();
-        eprintln!("{n} obstacle points: status {}, {} rows, {} iterations, {:.0} us", t.qp_status, t.rows, t.iterations, t.solve_time_us);
+        eprintln!("{n} obstacle points: status {}, {} rows, {} iterations, {:.0} us", t.qp_status.as_str(), t.rows, t.iterations, t.solve_time_us);
         c.bench_function(&format!("filter_{n}_obstacles"), |b| b.iter(|| layer.filter(&input)));
     }
     let Ok(mut qp) = TwoVarQp::new(9, 1.0, None, &QpSolverSettings::default()) else { return };
