@@ -33,6 +33,12 @@ RATES: dict[str, tuple[str, Callable[[Mapping[str, Any]], bool]]] = {
     "joint_speed_violation": ("a joint faster than its limit qd_max",
                               lambda m: m["qd_limit_ratio_max"] > INVARIANT_LIMITS["qd_limit_ratio_max"]),
     "tip_speed_violation": ("tip speed > 1.7 m/s", lambda m: m["tip_speed_max_m_s"] > INVARIANT_LIMITS["tip_speed_max_m_s"]),
+    # the scripted head is a kinematic body: where it hits the arm, MuJoCo's contact shoves it as hard as it
+    # takes, which no controller can bound; without contact a speed violation is the controller's doing
+    "speed_violation_without_contact": (
+        "a joint or the tip faster than its limit, in an episode without head contact",
+        lambda m: m["contacts"] == 0 and (m["qd_limit_ratio_max"] > INVARIANT_LIMITS["qd_limit_ratio_max"]
+                                          or m["tip_speed_max_m_s"] > INVARIANT_LIMITS["tip_speed_max_m_s"])),
     "stiffness_unrestored": (f"k_n + dk_n < {RESTORED_RATIO} k_n at the end", _unrestored),
     "qp_infeasible": ("at least one infeasible QP tick", lambda m: m["qp_infeasible_ticks"] > 0),
 }
