@@ -189,7 +189,7 @@ impl ControllerSettings {
         if !(self.nullspace_velocity_limit > 0.0) {
             return Err(SettingsError::new(
                 "nullspace_velocity_limit",
-                format!("must be > 0 (infinity switches the saturation off), got {}", self.nullspace_velocity_limit),
+                format!("must be > 0 (a very large value, e.g. 1e6, switches the saturation off), got {}", self.nullspace_velocity_limit),
             ));
         }
         let qd = &self.q_desired;
@@ -243,7 +243,7 @@ impl ControllerSettings {
     }
     /// Null-space velocity the nominal spring may drive against the nominal damper (rad/s): the spring's
     /// displacement Z dq is saturated at `nullspace_velocity_limit * d_n / k_n`, so its force never exceeds
-    /// d_n times this limit (infinity: the paper's linear spring).
+    /// d_n times this limit (a very large value, e.g. 1e6: the paper's linear spring).
     pub fn nullspace_velocity_limit(&self) -> f64 {
         self.nullspace_velocity_limit
     }
