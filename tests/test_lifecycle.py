@@ -89,13 +89,14 @@ KILLED = textwrap.dedent("""
     from nscbf import runner, scenario
     KILL_AT = float(sys.argv[3])
 
-    class Killer(runner.Sensor):
-        def read(self, t, q, qd):
+    class Killer:
+        # the per-tick step_trace hook: called after the controller step of tick t, before the tick is
+        # recorded; dies there as a SIGKILL from outside would
+        def add(self, t, *tick):
             if t >= KILL_AT:
                 os.kill(os.getpid(), signal.SIGKILL)  # no close, no destructors, no atexit
-            return q, qd
 
-    runner.run_episode(scenario.load(sys.argv[1]), "ns_qp", sys.argv[2], progress=False, sensor=Killer())
+    runner.run_episode(scenario.load(sys.argv[1]), "ns_qp", sys.argv[2], progress=False, step_trace=Killer())
 """)
 
 
