@@ -693,15 +693,7 @@ pub fn least_violation(
     hi: [f64; 2],
 ) -> LeastViolation {
     let first = slack.solve(rows, lo, hi);
-    let unsolved = QpSolution {
-        status: clarabel::solver::SolverStatus::Unsolved,
-        z: [0.0; 2],
-        s: 0.0,
-        iterations: 0,
-        solve_time_us: 0.0,
-        trivial: false,
-        calls: 0,
-    };
+    let unsolved = QpSolution::without_solve(clarabel::solver::SolverStatus::Unsolved, false);
     if !first.accepted() {
         return LeastViolation { first, second: unsolved, z: None };
     }

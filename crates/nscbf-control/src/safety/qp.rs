@@ -129,6 +129,11 @@ pub struct QpSolution {
 }
 
 impl QpSolution {
+    /// A verdict reached without calling Clarabel: z = 0, no iterations, no time.
+    pub fn without_solve(status: SolverStatus, trivial: bool) -> Self {
+        QpSolution { status, z: [0.0; 2], s: 0.0, iterations: 0, solve_time_us: 0.0, trivial, calls: 0 }
+    }
+
     /// Solved, or AlmostSolved (accepted, reduced accuracy).
     pub fn accepted(&self) -> bool {
         matches!(self.status, SolverStatus::Solved | SolverStatus::AlmostSolved)
@@ -272,21 +277,13 @@ impl TwoVarQp {
     pub fn solve(&mut self, rows: &[QpRow], lo: [f64; 2], hi: [f64; 2]) -> QpSolution {
         let start = Instant::now();
         if rows.len() > self.capacity {
-            return QpSolution {
-                status: SolverStatus::NumericalError,
-                z: [0.0; 2],
-                s: 0.0,
-                iterations: 0,
-                solve_time_us: 0.0,
-                trivial: false,
-                calls: 0,
-            };
+            return QpSolution::without_solve(SolverStatus::NumericalError, false);
         }
         // z = 0, the unconstrained minimiser, is the optimum whenever it satisfies every row; Clarabel is
         // not called then (its iterations can stall when the solution activates no constraint).
         let zero_ok = rows.iter().all(|r| r.b >= 0.0) && lo[0] <= 0.0 && lo[1] <= 0.0 && hi[0] >= 0.0 && hi[1] >= 0.0;
         if zero_ok {
-            return QpSolution { status: SolverStatus::Solved, z: [0.0; 2], s: 0.0, iterations: 0, solve_time_us: 0.0, trivial: true, calls: 0 };
+            return QpSolution::without_solve(SolverStatus::Solved, true);
         }
         let beta = self.beta;
         // y-space box: |y0| <= max(|lo0|,|hi0|), |y1| <= beta * max(..), 0 <= y2 <= sigma * S_CAP.
@@ -542,7 +539,7 @@ impl TieredQp {
     fn solve_in(tiers: &mut [TwoVarQp], rows: &[QpRow], lo: [f64; 2], hi: [f64; 2]) -> QpSolution {
         match tiers.iter_mut().find(|t| t.capacity() >= rows.len()) {
             Some(t) => t.solve(rows, lo, hi),
-            None => QpSolution { status: SolverStatus::NumericalError, z: [0.0; 2], s: 0.0, iterations: 0, solve_time_us: 0.0, trivial: false, calls: 0 },
+            None => QpSolution::without_solve(SolverStatus::NumericalError, false),
         }
     }
 }
