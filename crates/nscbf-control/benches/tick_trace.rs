@@ -19,7 +19,7 @@
 //! `--set safety.solver.tol_gap=1e-6` overrides a controller setting (dotted path, JSON value) for every
 //! replay, to measure a tuning: the torque check then reports how far the answer moved.
 //! `--once` (with `--points N`: the sweep's cover of N points) replays each trace once, printing one
-//! line: for `valgrind --tool=callgrind`, whose instruction counts do not depend on the machine's load
+//! line with a digest of every commanded torque (equal digests: the same torques bit for bit): for `valgrind --tool=callgrind`, whose instruction counts do not depend on the machine's load
 //! (benches/callgrind_tick.sh, docs/performance.md).
 //! Measured numbers go to docs/performance.md, never into assertions: nothing here passes or fails.
 
@@ -167,13 +167,32 @@ fn info(c: &Controller) -> TickInfo {
     }
 }
 
-/// One replay: each tick's time (ns) and, when asked, what it did and the largest torque difference.
-fn replay(trace: &Trace, obstacles: &dyn Fn(&Tick) -> Vec<Obstacle>, max_obstacles: usize, want_info: bool) -> (Vec<u64>, Vec<TickInfo>, f64) {
+/// One replay's results.
+struct Replay {
+    /// Each tick's time (ns).
+    times: Vec<u64>,
+    /// What each tick did (when asked).
+    infos: Vec<TickInfo>,
+    /// The largest difference from the recorded torque (Nm; when asked).
+    tau_diff: f64,
+    /// FNV-1a over the bits of every commanded torque (when asked): equal digests mean the same torques bit
+    /// for bit, also where the trace records none (the sweep's covers).
+    digest: u64,
+}
+
+/// Folds `tau`'s bits into an FNV-1a digest.
+fn digest_torque(digest: u64, tau: &Vec7) -> u64 {
+    tau.iter().flat_map(|x| x.to_bits().to_le_bytes()).fold(digest, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3))
+}
+
+/// One replay: each tick's time (ns) and, when asked, what it did and how its torques compare.
+fn replay(trace: &Trace, obstacles: &dyn Fn(&Tick) -> Vec<Obstacle>, max_obstacles: usize, want_info: bool) -> Replay {
     let mut c = controller(trace, max_obstacles);
     let inputs: Vec<Vec<Obstacle>> = trace.ticks.iter().map(obstacles).collect();
     let mut times = Vec::with_capacity(trace.ticks.len());
     let mut infos = Vec::new();
     let mut tau_diff = 0.0f64;
+    let mut digest = 0xcbf2_9ce4_8422_2325;
     for (tick, obs) in trace.ticks.iter().zip(&inputs) {
         let input = ControlInput { t: tick.t, q: tick.q, qd: tick.qd, reference: tick.reference, obstacles: obs };
         let start = Instant::now();
@@ -185,9 +204,10 @@ fn replay(trace: &Trace, obstacles: &dyn Fn(&Tick) -> Vec<Obstacle>, max_obstacl
         if want_info {
             infos.push(info(&c));
             tau_diff = tau_diff.max((tau - tick.tau).amax());
+            digest = digest_torque(digest, &tau);
         }
     }
-    (times, infos, tau_diff)
+    Replay { times, infos, tau_diff, digest }
 }
 
 fn histogram(times: impl Iterator<Item = u64>) -> Histogram<u64> {
@@ -242,10 +262,10 @@ impl Targets {
 fn report(trace: &Trace, repeats: usize) -> (f64, f64, f64) {
     let same = |t: &Tick| t.obstacles.clone();
     let max_obstacles = trace.ticks.first().map_or(1, |t| t.obstacles.len()).max(1);
-    let (first, infos, tau_diff) = replay(trace, &same, max_obstacles, true);
+    let Replay { times: first, infos, tau_diff, .. } = replay(trace, &same, max_obstacles, true);
     let mut runs = vec![first];
     for _ in 1..repeats {
-        runs.push(replay(trace, &same, max_obstacles, false).0);
+        runs.push(replay(trace, &same, max_obstacles, false).times);
     }
     let clarabel: Vec<bool> = infos.iter().map(TickInfo::clarabel).collect();
     let all: Vec<_> = runs.iter().map(|r| histogram(r.iter().copied())).collect();
@@ -305,10 +325,10 @@ fn sweep(trace: &Trace, repeats: usize) -> (f64, f64) {
     let mut p50 = Vec::new();
     for n in SWEEP {
         let f = |t: &Tick| cover(t, n);
-        let (first, infos, _) = replay(trace, &f, n, true);
+        let Replay { times: first, infos, .. } = replay(trace, &f, n, true);
         let mut runs = vec![first];
         for _ in 1..repeats {
-            runs.push(replay(trace, &f, n, false).0);
+            runs.push(replay(trace, &f, n, false).times);
         }
         let clarabel: Vec<bool> = infos.iter().map(TickInfo::clarabel).collect();
         let all = summary(&runs.iter().map(|r| histogram(r.iter().copied())).collect::<Vec<_>>());
@@ -373,12 +393,12 @@ fn main() {
     if once {
         for t in &traces {
             let obstacles = |x: &Tick| if points > 0 { cover(x, points) } else { x.obstacles.clone() };
-            let (times, infos, tau_diff) = replay(t, &obstacles, points.max(1), true);
+            let Replay { times, infos, tau_diff, digest } = replay(t, &obstacles, points.max(1), true);
             let calls: Vec<&TickInfo> = infos.iter().filter(|i| i.clarabel()).collect();
             let iterations: u64 = calls.iter().map(|i| i.iterations).sum();
             let not_solved = calls.iter().filter(|i| i.status != "Solved").count();
             println!(
-                "{}: {} ticks replayed once; {} Clarabel calls, {iterations} iterations, {not_solved} not Solved; torque vs recorded {tau_diff:.3e} Nm",
+                "{}: {} ticks replayed once; {} Clarabel calls, {iterations} iterations, {not_solved} not Solved; torque vs recorded {tau_diff:.3e} Nm; torque digest {digest:016x}",
                 t.name,
                 times.len(),
                 calls.len()

@@ -63,9 +63,15 @@ impl RobotModel {
         // first one moved by both joints.
         let g0 = join(&Vector3::zeros(), &-self.gravity);
         for j in 0..NV {
-            for i in 0..NV {
-                let m = i.max(j);
-                let (ic, bc) = (&composite[m], &coriolis_composite[m]);
+            // Rows i <= j share body m = j: its two products with column j are formed once.
+            let (ic, bc) = (&composite[j], &coriolis_composite[j]);
+            let (mass_col, coriolis_col) = (ic * d.motion[j], ic * d.motion_dot[j] + bc * d.motion[j]);
+            for i in 0..=j {
+                d.mass[(i, j)] = d.motion[i].dot(&mass_col);
+                d.coriolis[(i, j)] = d.motion[i].dot(&coriolis_col);
+            }
+            for i in j + 1..NV {
+                let (ic, bc) = (&composite[i], &coriolis_composite[i]);
                 d.mass[(i, j)] = d.motion[i].dot(&(ic * d.motion[j]));
                 d.coriolis[(i, j)] = d.motion[i].dot(&(ic * d.motion_dot[j] + bc * d.motion[j]));
             }

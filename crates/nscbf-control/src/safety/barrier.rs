@@ -191,9 +191,12 @@ fn sliding_term(seg: &WorldSegment, cp: &ClosestPoint, f: &Vector3<f64>, f_dot: 
 impl BarrierRow {
     /// True when every number in the row is finite (asserted by the tests, checked every tick).
     pub fn is_finite(&self) -> bool {
-        // Plain loops over fixed arrays: the chained iterator cost 300 instructions per row, a third of the row.
+        // x - x is +0 for a finite x and NaN otherwise, so the sum is 0 exactly when every number is
+        // finite: no branch per number (the chained iterator cost 300 instructions per row, a third of
+        // the row; 22 early-exit tests still 80).
         let scalars = [self.h, self.d, self.gap, self.d_dot, self.b_bf, self.kappa, self.b_z, self.a_z[0], self.a_z[1]];
         let vectors = [self.rho.x, self.rho.y, self.rho.z, self.n.x, self.n.y, self.n.z];
-        scalars.iter().all(|x| x.is_finite()) && self.a_bf.iter().all(|x| x.is_finite()) && vectors.iter().all(|x| x.is_finite())
+        let zero_if_finite = |xs: &[f64]| xs.iter().fold(0.0, |acc, x| acc + (x - x));
+        zero_if_finite(&scalars) + zero_if_finite(&self.a_bf) + zero_if_finite(&vectors) == 0.0
     }
 }

@@ -28,6 +28,7 @@ pub use settings::{InfeasiblePolicy, ObstacleMotion, SafetySettings, TankPotenti
 pub use telemetry::{Fallback, PerCapsule, SafetyTelemetry, MAX_CAPSULES, SAFETY_TELEMETRY_SCHEMA};
 
 use barrier::{barrier_row, RowContext};
+use qp::row_norm;
 use capsule::{point_kinematics, ClosestPoint, WorldSegment};
 use tank::TankTick;
 
@@ -512,7 +513,7 @@ impl SafetyLayer {
             } else {
                 QpRow { a: [0.0; 2], b: -1.0, slack: 0.0 }
             };
-            let an = row.a[0].hypot(row.a[1]);
+            let an = row_norm(row.a[0], row.a[1]);
             if row.b < 0.0 && an * box_radius < -row.b {
                 counts.unsatisfiable += 1;
             }
@@ -679,7 +680,7 @@ impl SafetyLayer {
         let mut t = SafetyTelemetry { t: input.t, ..SafetyTelemetry::default() };
         Self::clear_per_capsule(&mut t, n_caps);
         let is_active = |a: [f64; 2], b: f64| {
-            let an = a[0].hypot(a[1]);
+            let an = row_norm(a[0], a[1]);
             an > 0.0 && a[0] * z[0] + a[1] * z[1] >= b - ACTIVE_TOL * an
         };
         for r in &self.rows {

@@ -487,7 +487,7 @@ impl TieredQp {
         let radius = lo[0].abs().max(hi[0].abs()).hypot(lo[1].abs().max(hi[1].abs()));
         self.scratch.clear();
         for r in rows.iter().take(self.scratch.capacity()) {
-            let redundant = r.b.is_finite() && r.b >= r.a[0].hypot(r.a[1]) * radius;
+            let redundant = r.b.is_finite() && r.b >= row_norm(r.a[0], r.a[1]) * radius;
             if !redundant {
                 self.scratch.push(*r);
             }
@@ -497,7 +497,7 @@ impl TieredQp {
             return Self::solve_in(&mut self.tiers, &self.scratch, lo, hi);
         }
         let beta = self.beta;
-        let norm = |r: &QpRow| r.a[0].hypot(r.a[1] / beta);
+        let norm = |r: &QpRow| row_norm(r.a[0], r.a[1] / beta);
         // Nearest to binding first (rows without a finite key, zero or non-finite, first of all): the
         // REDUCED_ROWS smallest keys by selection, each key computed once.
         self.keyed.clear();
@@ -541,6 +541,19 @@ impl TieredQp {
             Some(t) => t.solve(rows, lo, hi),
             None => QpSolution::without_solve(SolverStatus::NumericalError, false),
         }
+    }
+}
+
+/// |(x, y)| for a row's coefficients, which the layer compares with their norm several times per row and
+/// tick: sqrt(x^2 + y^2) where the squares keep their range, else `f64::hypot` (whose scaling costs ~45
+/// instructions in glibc, 8 % of a tick with 32 obstacle points; docs/performance.md). Within an ulp of
+/// hypot.
+pub(crate) fn row_norm(x: f64, y: f64) -> f64 {
+    let sq = x * x + y * y;
+    if sq > 1e-290 && sq < 1e290 {
+        sq.sqrt()
+    } else {
+        x.hypot(y)
     }
 }
 
