@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from nscbf import runner
-from nscbf.metrics import compute_metrics, main_task_deviation
-from nscbf.recording import (METRICS_SERIES, RecordingError, metrics_params, read_recording,
-                             series_for_metrics)
+from nscbf.metrics import EpisodeMetrics, compute_metrics, json_ready, main_task_deviation
+from nscbf.recording import (METRICS_SERIES, RecordingError, SeriesStream, aligned_series, metrics_params,
+                             read_recording, series_for_metrics)
 
 REPO = Path(__file__).resolve().parent.parent
 #: Long enough for the head to reach the elbow (t = 1.0 s in join_boxes) and the QP to act.
@@ -163,6 +163,58 @@ def test_a_cut_file_yields_its_earlier_ticks(episode, tmp_path) -> None:
     # metrics of the part are computable and bounded by the whole's
     m = compute_metrics(a, **metrics_params(part))
     assert m["steps"] == n and m["h_min"] >= compute_metrics(b, **metrics_params(full))["h_min"]
+
+
+#: Series of the figures besides the metrics' (nscbf.report reads them optionally).
+OPTIONAL = ["safety_distance_t", "truth_h_min", "k_applied", "d_applied", "k_n", "d_n"]
+
+
+@pytest.mark.parametrize("chunk_ticks", [4096, 100, 7])
+def test_the_stream_gives_the_whole_reads_series_chunk_by_chunk(episode, tmp_path, chunk_ticks) -> None:
+    """SeriesStream is aligned_series(read_recording(...)) in pieces: every value and dtype, for a complete
+    file and for one cut in the middle; it never holds much more than a chunk of messages."""
+    cut = tmp_path / "cut.mcap.partial"
+    cut.write_bytes(cut_in_the_middle(episode.mcap_path))
+    for path in (episode.mcap_path, cut):
+        rec = read_recording(path)
+        whole = aligned_series(rec, [*METRICS_SERIES, *OPTIONAL])
+        stream = SeriesStream(path, METRICS_SERIES, optional=OPTIONAL, chunk_ticks=chunk_ticks)
+        chunks = list(stream)
+        assert [len(c["t"]) for c in chunks[:-1]] == [chunk_ticks] * (len(chunks) - 1)
+        assert stream.names == list(whole) and all(list(c) == list(whole) for c in chunks)
+        for name, a in whole.items():
+            b = np.concatenate([c[name] for c in chunks])
+            assert b.dtype == a.dtype and np.array_equal(b, a, equal_nan=a.dtype.kind == "f"), name
+        assert (stream.info.complete, stream.info.problem, stream.info.metadata) == \
+            (rec.complete, rec.problem, rec.metadata)
+        # four topics of chunk_ticks messages, plus what one 100 ms chunk of the file (100 ticks) adds
+        assert stream.peak_buffered <= 4 * (chunk_ticks + max(1, chunk_ticks // 4) + 100), stream.peak_buffered
+    assert not stream.info.complete
+
+
+def test_metrics_streamed_from_the_mcap_equal_the_metrics_file_bit_for_bit(episodes) -> None:
+    """Fed to EpisodeMetrics in the runner's chunks, the recording gives every value of the metrics file
+    exactly (the tolerance of the whole-series recomputation above is not needed)."""
+    for variant, episode in episodes.items():
+        written = json.loads(episode.metrics_path.read_text())
+        stream = SeriesStream(episode.mcap_path, METRICS_SERIES, optional=["safety_distance_t"])
+        acc = None
+        for chunk in stream:
+            acc = acc or EpisodeMetrics(**metrics_params(stream.info))
+            acc.add(chunk)
+        again = json.loads(json.dumps(json_ready(acc.result())))
+        assert again == {k: written[k] for k in again}, variant
+
+
+def test_a_stream_missing_a_series_names_it(episode, monkeypatch) -> None:
+    from nscbf import recording
+
+    monkeypatch.setitem(recording.SERIES, "nonexistent", ("/truth", "nowhere"))
+    with pytest.raises(RecordingError, match=r"has no nonexistent \(/truth.nowhere\)"):
+        list(SeriesStream(episode.mcap_path, ["q", "nonexistent"]))
+    stream = SeriesStream(episode.mcap_path, ["q"], optional=["nonexistent", "fallback_ticks"])
+    next(iter(stream))
+    assert stream.names == ["t", "q", "fallback_ticks"]  # an optional one is left out
 
 
 @pytest.mark.parametrize("content", [b"", b"\x89MC", b"not an mcap file at all, just text\n" * 10])

@@ -16,6 +16,7 @@ from test_readback import cut_in_the_middle, short_scenario
 
 import nscbf
 from nscbf import runner
+from nscbf.metrics import json_ready
 from nscbf.report import (PAPER, add_report_parser, distances_figure, fig3_figure, fig4_figure,
                           load_episode, report)
 
@@ -197,3 +198,65 @@ def test_a_cut_recording_is_drawn_up_to_its_last_complete_tick(recordings, tmp_p
     t = lines(fig3_figure(ep))["truth_h_min"].get_xdata()
     assert 0 < t.size < full_t.size and np.array_equal(t, full_t[: t.size])
     assert "join_boxes-ns_qp (incomplete)" in (folder / "report" / "table1.md").read_text()
+
+
+def test_a_long_recording_is_drawn_from_a_bounded_number_of_points(recordings) -> None:
+    """A recording of more ticks than bins (any over 2,048 ticks with the default MAX_BINS; here 64 bins
+    for 1,500 ticks) is drawn from per-bin points: at most 4 per bin and line, each a recorded (t, value),
+    with each bin's recorded min and max among them. What a line holds depends on the bins, not on the
+    recording's length; the metrics still equal the metrics file, bit for bit."""
+    path = recordings["ns_qp"].mcap_path
+    ep = load_episode(path, max_bins=64)
+    t = raw(path, "/truth", "t")
+    m = ep.plot.ticks_per_bin
+    assert m == 32 and len(ep.plot) == -(-t.size // m) <= 64
+    got = lines(fig3_figure(ep))
+    for gid, topic in (("truth_h_min", "/truth"), ("ctrl_h_min", "/safety"), ("k_applied", "/safety")):
+        y = raw(path, topic, gid.removeprefix("truth_").removeprefix("ctrl_"))
+        x_line, y_line = got[gid].get_xdata(), got[gid].get_ydata()
+        assert x_line.size <= 4 * 64
+        at = np.searchsorted(t, x_line)
+        assert np.array_equal(t[at], x_line) and np.array_equal(y[at], y_line), gid
+        for start in range(0, t.size, m):
+            in_bin = (at >= start) & (at < start + m)
+            assert y[start:start + m].min() in y_line[in_bin] and y[start:start + m].max() in y_line[in_bin], gid
+    written = json.loads(recordings["ns_qp"].metrics_path.read_text())
+    assert json.loads(json.dumps(json_ready(ep.metrics))) == {k: written[k] for k in ep.metrics}
+
+
+def test_a_decimated_figure_looks_like_the_tick_by_tick_one(tmp_path) -> None:
+    """Fig. 3 of 60,000 synthetic ticks (smooth swings, an oscillation of ~2 pixel columns' period, steps,
+    spikes of one tick and a gap) drawn from the default 2,048 bins and tick by tick: the PNGs differ in
+    almost no pixel (antialiasing), although the first holds over 10 times fewer points."""
+    from nscbf.decimate import MAX_BINS, Decimator
+    from nscbf.recording import RecordingInfo
+    from nscbf.report import DRAWN, Episode
+
+    n, dt = 60_000, 1e-3
+    t = np.arange(n) * dt
+    rng = np.random.default_rng(3)
+    h = 0.5 + 0.3 * np.sin(t / 3.0) + 0.02 * np.sin(t * 40.0) + 0.1 * (t > 31.0)
+    h[rng.integers(0, n, 30)] += 0.2  # spikes of one tick
+    h[40_000:40_400] = np.nan  # a gap of 0.4 s
+    k = np.where((t > 5) & (t < 9), 10.0 - 8.0 * np.sin((t - 5) * np.pi / 4), 10.0)
+    # the dashed line smooth: the dash pattern follows the path's length, which a zigzag within a pixel
+    # column changes (each dash is still there, shifted)
+    ctrl = 0.45 + 0.3 * np.sin(t / 3.0)
+    series = {"truth_h_min": h, "ctrl_h_min": ctrl, "k_applied": k, "d_applied": 3.5 + 0.1 * (k - 10.0),
+              "k_n": np.full(n, 10.0), "d_n": np.full(n, 3.5)}
+    assert set(series) == set(DRAWN)
+    pngs = []
+    for max_bins in (MAX_BINS, 65_536):
+        plot = Decimator(max_bins)
+        for s in range(0, n, 4096):
+            plot.add(t[s:s + 4096], {name: y[s:s + 4096] for name, y in series.items()})
+        ep = Episode(RecordingInfo(tmp_path / "synthetic-ns_qp.mcap", complete=True), n, 0.0, n * dt,
+                     {"qp_active_intervals": [[5.0, 9.0]]}, {"dt": dt}, plot, [[6.0, 6.5]])
+        fig = fig3_figure(ep)
+        points = sum(line.get_xdata().size for line in lines(fig).values())
+        fig.savefig(tmp_path / f"{max_bins}.png")
+        pngs.append((points, matplotlib.image.imread(tmp_path / f"{max_bins}.png")[..., :3]))
+    (few, decimated), (every, full) = pngs
+    assert every == 6 * n and few < every / 10, (few, every)
+    differ = np.abs(decimated - full).max(axis=2) > 0.25
+    assert differ.mean() < 1e-3, f"{differ.sum()} pixels differ"

@@ -1,14 +1,11 @@
 """Memory of long episodes: the peak resident memory (max RSS) of `nscbf run`, `nscbf run --variant all`
-and `nscbf report`, each in its own process, for one scenario at two durations (default join_boxes
-stretched to 60 s and 600 s: the people and the task hold their last waypoint), and the ratio of the long
-to the short run. Issue 10's target is a ratio <= 1.2 for each: memory that does not grow with the
-episode. Nothing here is a pass/fail test; docs/performance.md quotes the output.
+and `nscbf report` (of the one recording of the first, and of the three of the second), each in its own
+process, for one scenario at two durations (default join_boxes stretched to 60 s and 600 s: the people and
+the task hold their last waypoint), and the ratio of the long to the short run. Issue 10's target is a
+ratio <= 1.2 for each: memory that does not grow with the episode. Nothing here is a pass/fail test;
+docs/performance.md quotes the output.
 
-    python -m nscbf.membench [SCENARIO] [--short 60] [--long 600] [--report-short 6] [--report-long 60]
-
-`nscbf report` does not stream its input yet: it holds every message of a recording (about 1.3 GB for
-one 60 s join_boxes recording), so it is measured on one variant at shorter durations by default; at
-600 s it would take ~13 GB per recording, more than this machine should be asked for.
+    python -m nscbf.membench [SCENARIO] [--short 60] [--long 600]
 """
 
 from __future__ import annotations
@@ -66,32 +63,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("scenario", nargs="?", default="scenarios/join_boxes.toml", type=Path)
     p.add_argument("--short", type=float, default=60.0, help="the short episode's duration (s, default 60)")
     p.add_argument("--long", type=float, default=600.0, help="the long episode's duration (s, default 600)")
-    p.add_argument("--report-short", type=float, default=6.0, help="durations for `nscbf report` of one ns_qp "
-                   "recording (s, default 6 and 60)")
-    p.add_argument("--report-long", type=float, default=60.0)
     args = p.parse_args(argv)
-    if not (0 < args.short < args.long and 0 < args.report_short < args.report_long):
-        p.error("need 0 < --short < --long and 0 < --report-short < --report-long")
-    rows: dict[str, tuple[float, float, list[float]]] = {
-        "run": (args.short, args.long, []), "run --variant all": (args.short, args.long, []),
-        "report (one recording)": (args.report_short, args.report_long, [])}
+    if not 0 < args.short < args.long:
+        p.error("need 0 < --short < --long")
+    durations = (args.short, args.long)
+    rows: dict[str, list[float]] = {name: [] for name in (
+        "run", "run --variant all", "report (1 recording)", "report (3 recordings)")}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        for i in (0, 1):
-            for name, (short, long, rss) in rows.items():
-                duration = (short, long)[i]
-                sc = stretched(args.scenario, duration, folder)
-                out = folder / f"{name.split()[0]}-{len(rss)}-{duration:g}"
-                if name == "run":
-                    rss.append(max_rss_mb(["run", str(sc), "--out", str(out), "--quiet"]))
-                elif name == "run --variant all":
-                    rss.append(max_rss_mb(["run", str(sc), "--variant", "all", "--out", str(out), "--quiet"]))
-                else:
-                    max_rss_mb(["run", str(sc), "--out", str(out), "--quiet"])
-                    rss.append(max_rss_mb(["report", str(out), "--out", str(out / "report")]))
+        for duration in durations:
+            sc = str(stretched(args.scenario, duration, folder))
+            one, three = folder / f"one-{duration:g}", folder / f"three-{duration:g}"
+            rows["run"].append(max_rss_mb(["run", sc, "--out", str(one), "--quiet"]))
+            rows["run --variant all"].append(max_rss_mb(["run", sc, "--variant", "all", "--out", str(three),
+                                                         "--quiet"]))
+            rows["report (1 recording)"].append(max_rss_mb(["report", str(one), "--out", str(one / "report")]))
+            rows["report (3 recordings)"].append(max_rss_mb(["report", str(three), "--out",
+                                                             str(three / "report")]))
     print(f"scenario {args.scenario.stem}: max RSS of each command in its own process (MB)")
     print(f"{'command':<24} {'short':>12} {'long':>12} {'ratio':>7}  target: ratio <= {MEMORY_TARGET}")
-    for name, (short, long, (a, b)) in rows.items():
+    short, long = durations
+    for name, (a, b) in rows.items():
         ratio = b / a
         verdict = "met" if ratio <= MEMORY_TARGET else "NOT met"
         print(f"{name:<24} {a:>5.0f} ({short:g} s) {b:>5.0f} ({long:g} s) {ratio:>6.2f}  {verdict}")

@@ -72,7 +72,12 @@ def intervals(flags: F64, t: F64, t_end: float) -> list[list[float]]:
     return [[float(times[a]), float(times[b])] for a, b in zip(starts, stops)]
 
 
-class _Runs:
+#: Ticks per chunk in which an episode's series are fed to EpisodeMetrics, by the runner and by the
+#: recording's read-back (recording.SeriesStream) alike: sums then add up in the same order, bit for bit.
+SERIES_CHUNK = 4096
+
+
+class Runs:
     """Runs of True in a boolean series fed chunk by chunk: their count and, if asked, their [start, end]
     times as `intervals` gives them for the whole series."""
 
@@ -140,7 +145,7 @@ class EpisodeMetrics:
         self.h, self.d, self.s, self.ctrl = _ArgMin(), _ArgMin(), _ArgMin(), _ArgMin()
         self.h_by_part: F64 | None = None
         self.d_by_part: F64 | None = None
-        self.runs = {"qp_active": _Runs(), "contacts": _Runs(False), "over": _Runs(False)}
+        self.runs = {"qp_active": Runs(), "contacts": Runs(False), "over": Runs(False)}
         self.tank_min = math.inf
         self.manipulability_min: float | None = None
         self.stiffness = True  # the series carry k_n, d_n, dk_n, dd_n

@@ -2,11 +2,21 @@
 `nscbf.metrics.compute_metrics` takes, so that a recording's metrics can be recomputed from the file alone.
 
     rec = read_recording("recordings/join_boxes.mcap")
-    rec["/safety"]["h"]             # (N, n_capsules), JSON null -> NaN
+    rec["/safety"]["links.h"]       # (N, n_capsules), NaN where a capsule has no obstacle point
     rec["/safety"].time             # (N,) log time in s
     rec.metadata["run"]["variant"]  # MCAP metadata records
     rec.log                         # /log entries (time, level, message)
     metrics = compute_metrics(series_for_metrics(rec), **metrics_params(rec))
+
+read_recording holds every message (about 1 GB per simulated minute once decoded). For long recordings,
+SeriesStream gives the same series chunk by chunk, holding about one chunk:
+
+    stream = SeriesStream("recordings/join_boxes.mcap", METRICS_SERIES, optional=["safety_distance_t"])
+    acc = None
+    for chunk in stream:                       # SERIES_CHUNK ticks each
+        acc = acc or EpisodeMetrics(**metrics_params(stream.info))
+        acc.add(chunk)
+    metrics = acc.result()                     # the metrics file's values, bit for bit
 
 One linear pass over the file's records (`mcap.stream_reader.StreamReader`, the PyPI `mcap` reader),
 the same for a finished file and for one whose writer was killed (no summary, no footer, last chunk cut):
@@ -26,7 +36,7 @@ import json
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 from mcap.exceptions import EndOfFile
@@ -35,6 +45,7 @@ from mcap.stream_reader import StreamReader
 from mcap_protobuf.decoder import DecoderFactory
 
 from nscbf.errors import NscbfError
+from nscbf.metrics import SERIES_CHUNK
 
 #: Suffix of a recording being written: the runner renames <stem>.mcap.partial to <stem>.mcap once complete.
 PARTIAL_SUFFIX = ".partial"
@@ -137,22 +148,14 @@ class LogEntry:
 
 
 @dataclass
-class Recording:
-    """An MCAP recording read back. `complete` is False for a file without footer (a killed run);
-    `problem` says where and why the scan stopped early."""
+class RecordingInfo:
+    """What a recording says about itself: its metadata records, whether it is complete (False for a file
+    without footer: a killed run) and, if not, where and why the scan stopped (`problem`)."""
 
     path: Path
-    metadata: dict[str, dict[str, str]]
-    topics: dict[str, Topic]
-    log: list[LogEntry]
-    complete: bool
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    complete: bool = False
     problem: str | None = None
-
-    def __getitem__(self, topic: str) -> Topic:
-        try:
-            return self.topics[topic]
-        except KeyError:
-            raise KeyError(f"{self.path}: no channel {topic} (channels: {', '.join(sorted(self.topics))})") from None
 
     @property
     def scenario(self) -> str:
@@ -178,6 +181,20 @@ class Recording:
         """Names of the capsules in the order of the /truth arrays."""
         raw = self.metadata.get("truth", {}).get("links")
         return list(json.loads(raw)) if raw else []
+
+
+@dataclass
+class Recording(RecordingInfo):
+    """An MCAP recording read back whole: every channel's messages (`topics`) and the /log entries."""
+
+    topics: dict[str, Topic] = field(default_factory=dict)
+    log: list[LogEntry] = field(default_factory=list)
+
+    def __getitem__(self, topic: str) -> Topic:
+        try:
+            return self.topics[topic]
+        except KeyError:
+            raise KeyError(f"{self.path}: no channel {topic} (channels: {', '.join(sorted(self.topics))})") from None
 
 
 @dataclass
@@ -211,74 +228,117 @@ class Scan:
             yield record
 
 
-def read_recording(path: str | Path) -> Recording:
-    """Reads every record of an MCAP file (see the module doc); RecordingError if it is not one."""
-    path = Path(path)
+def _messages(info: RecordingInfo) -> Iterator[tuple[Channel, Schema | None, Message]]:
+    """Every message of the file in file order with its channel and schema, one linear Scan that fills
+    `info` as it goes (metadata when their records come: nscbf writes them before the first message;
+    complete and problem at the end). RecordingError if the file cannot be opened or is not MCAP."""
     try:
-        f = open(path, "rb")
+        f = open(info.path, "rb")
     except OSError as e:
-        raise RecordingError(f"{path}: cannot open: {e.strerror or e}") from None
+        raise RecordingError(f"{info.path}: cannot open: {e.strerror or e}") from None
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
-    messages: dict[int, list[Message]] = defaultdict(list)
-    metadata: dict[str, dict[str, str]] = {}
-    complete = False
-    scan = Scan(path)
+    scan = Scan(info.path)
     with f:
         for record in scan.records(f):
             if isinstance(record, Message):
-                messages[record.channel_id].append(record)
+                ch = channels.get(record.channel_id)
+                if ch is not None:  # its channel record was in the lost tail: cannot happen for a message before it
+                    yield ch, schemas.get(ch.schema_id), record
             elif isinstance(record, Channel):
                 channels[record.id] = record
             elif isinstance(record, Schema):
                 schemas[record.id] = record
             elif isinstance(record, Metadata):
-                metadata[record.name] = dict(record.metadata)
+                info.metadata[record.name] = dict(record.metadata)
             elif isinstance(record, Footer):
-                complete = True
+                info.complete = True
+    info.problem = scan.problem
 
-    topics: dict[str, Topic] = {}
-    log: list[LogEntry] = []
+
+class ChannelDecoder:
+    """Decodes the messages of one channel into columns (the module doc says how), optionally only the
+    flattened fields in `keys` (decoding what nobody reads is most of a read's cost)."""
+
+    def __init__(self, path: Path, channel: Channel, schema: Schema | None, factory: DecoderFactory,
+                 keys: frozenset[str] | None = None) -> None:
+        self.path, self.topic, self.encoding = path, channel.topic, channel.message_encoding
+        self.schema_name = schema.name if schema else ""
+        self.decode: Any = None
+        self.plan: list[_Step] | None = None  # planned at the first message (its descriptor)
+        if self.encoding == "protobuf" and self.topic not in UNDECODED_PROTOBUF:
+            self.decode = factory.decoder_for(self.encoding, schema)
+            if self.decode is None:
+                raise RecordingError(f"{path}: {self.topic}: no protobuf schema to decode it with")
+        self.keys = keys
+
+    def _decoded(self, msgs: list[Message]) -> list[Any]:
+        try:
+            return [self.decode(m.data) for m in msgs]
+        except Exception as e:  # the protobuf runtime's DecodeError and friends
+            raise RecordingError(f"{self.path}: {self.topic}: undecodable message ({type(e).__name__}: {e})") from None
+
+    def columns(self, msgs: list[Message], log_time_ns: np.ndarray, dt: float | None) -> dict[str, np.ndarray]:
+        """One array per field over msgs (in log-time order, log_time_ns theirs), the derived columns and
+        TICK_TIME; the /log channel gives none (see log_entries)."""
+        fields: dict[str, np.ndarray] = {}
+        if self.encoding == "json":
+            fields = _columns(_decode_json(self.path, self.topic, msgs))
+        elif self.decode is not None and self.topic != "/log":
+            decoded = self._decoded(msgs)
+            if decoded:
+                if self.plan is None:
+                    self.plan = _plan(decoded[0].DESCRIPTOR, self.keys)
+                fields = {k: _array(v) for k, v in _flat_columns(decoded, self.plan).items()}
+        _derive(self.topic, fields)
+        fields[TICK_TIME] = _tick_time(log_time_ns, dt)
+        return fields
+
+    def log_entries(self, msgs: list[Message]) -> list[LogEntry]:
+        return [LogEntry(m.log_time / 1e9, _enum_name(d, "level"), d.message, d.name)
+                for m, d in zip(msgs, self._decoded(msgs))]
+
+
+def read_recording(path: str | Path) -> Recording:
+    """Reads every record of an MCAP file (see the module doc); RecordingError if it is not one. It holds
+    every message: for long recordings, SeriesStream reads the series chunk by chunk."""
+    rec = Recording(Path(path))
+    channels: dict[int, tuple[Channel, Schema | None]] = {}
+    messages: dict[int, list[Message]] = defaultdict(list)
+    for ch, schema, msg in _messages(rec):
+        channels[ch.id] = ch, schema
+        messages[ch.id].append(msg)
     factory = DecoderFactory()
-    dt = _metadata_dt(metadata)
+    dt = _metadata_dt(rec.metadata)
     for cid, msgs in messages.items():
-        ch = channels.get(cid)
-        if ch is None:  # its channel record was in the lost tail: cannot happen for a message before it
-            continue
+        ch, schema = channels[cid]
         msgs.sort(key=lambda m: m.log_time)
-        schema = schemas.get(ch.schema_id)
-        topic = Topic(ch.topic, schema.name if schema else "", ch.message_encoding,
+        decoder = ChannelDecoder(rec.path, ch, schema, factory)
+        topic = Topic(ch.topic, decoder.schema_name, ch.message_encoding,
                       np.array([m.log_time for m in msgs], dtype=np.int64))
-        if ch.message_encoding == "json":
-            topic.fields = _columns(_decode_json(path, ch.topic, msgs))
-        elif ch.message_encoding == "protobuf" and ch.topic not in UNDECODED_PROTOBUF:
-            decode = factory.decoder_for(ch.message_encoding, schema)
-            if decode is None:
-                raise RecordingError(f"{path}: {ch.topic}: no protobuf schema to decode it with")
-            try:
-                decoded = [decode(m.data) for m in msgs]
-            except Exception as e:  # the protobuf runtime's DecodeError and friends
-                raise RecordingError(f"{path}: {ch.topic}: undecodable message ({type(e).__name__}: {e})") from None
-            if ch.topic == "/log":
-                log.extend(LogEntry(m.log_time / 1e9, _enum_name(d, "level"), d.message, d.name)
-                           for m, d in zip(msgs, decoded))
-            else:
-                topic.fields = _columns([_proto_dict(d) for d in decoded])
-        _derive(topic)
-        topic.fields[TICK_TIME] = (np.rint(topic.log_time_ns / (dt * 1e9)) * dt if dt
-                                   else topic.log_time_ns / 1e9)
-        topics[ch.topic] = topic
-    log.sort(key=lambda e: e.t)
-    return Recording(path, metadata, topics, log, complete, scan.problem)
+        topic.fields = decoder.columns(msgs, topic.log_time_ns, dt)
+        if ch.topic == "/log" and decoder.decode is not None:
+            rec.log.extend(decoder.log_entries(msgs))
+        rec.topics[ch.topic] = topic
+    rec.log.sort(key=lambda e: e.t)
+    return rec
 
 
-def _derive(topic: Topic) -> None:
+def _tick_time(log_time_ns: np.ndarray, dt: float | None) -> np.ndarray:
+    """TICK_TIME of messages: k * dt with k the log time's tick, or log time / 1e9 without dt."""
+    return np.rint(log_time_ns / (dt * 1e9)) * dt if dt else log_time_ns / 1e9
+
+
+def _derive(topic: str, f: dict[str, np.ndarray]) -> None:
     """Adds the columns a recording gives exactly but does not store (docs/recording.md, What is derivable
     from what): /truth's surface distance, (centre - part_radius) - link_radius in the order the truth
     computes it, so bit for bit. Recordings that stored it keep theirs."""
-    f = topic.fields
-    if topic.name == "/truth" and "links.surface" not in f and {"links.centre", "links.part_radius"} <= f.keys():
+    if topic == "/truth" and "links.surface" not in f and {"links.centre", "links.part_radius"} <= f.keys():
         f["links.surface"] = (f["links.centre"] - f["links.part_radius"]) - f["links.link_radius"]
+
+
+#: What the derived columns (_derive) are computed from, per topic and column.
+DERIVED_FROM = {("/truth", "links.surface"): ("links.centre", "links.part_radius", "links.link_radius")}
 
 
 def _metadata_dt(metadata: dict[str, dict[str, str]]) -> float | None:
@@ -289,37 +349,74 @@ def _metadata_dt(metadata: dict[str, dict[str, str]]) -> float | None:
     return dt if dt > 0 and np.isfinite(dt) else None
 
 
-def _proto_dict(msg: Any) -> dict[str, Any]:
-    """A protobuf message as a flat dict: every field, set or not (proto3 omits zeros on the wire); a
-    singular message field's subfields as "a.b"; a repeated message field as one list per subfield
-    ("links.h" -> [h of each link]); repeated scalars as lists; google.protobuf.Timestamp as integer ns."""
-    out: dict[str, Any] = {}
-    for f in msg.DESCRIPTOR.fields:
-        value = getattr(msg, f.name)
-        if f.message_type is None:
-            out[f.name] = list(value) if _is_repeated(f) else value
-        elif f.message_type.full_name == "google.protobuf.Timestamp":
-            if not _is_repeated(f):
-                out[f.name] = value.seconds * 1_000_000_000 + value.nanos
-        elif _is_repeated(f):
-            rows = [_proto_dict(v) for v in value]
-            for sub in rows[0] if rows else _flat_keys(f.message_type):
-                out[f"{f.name}.{sub}"] = [r[sub] for r in rows]
-        else:
-            for sub, v in _proto_dict(value).items():
-                out[f"{f.name}.{sub}"] = v
+# ---- protobuf messages flattened into columns -------------------------------------------------------
+#
+# A message becomes a flat dict: every field, set or not (proto3 omits zeros on the wire); a singular
+# message field's subfields as "a.b"; a repeated message field as one list per subfield ("links.h" ->
+# [h of each link]); repeated scalars as lists; google.protobuf.Timestamp as integer ns. How a message
+# type is walked is planned once per channel (ChannelDecoder.plan).
+
+#: One step of a plan: (kind, field name, sub-plan). Kinds: "value", "list" (repeated scalar),
+#: "stamp" (Timestamp), "message" (singular message field), "rows" (repeated message field).
+_Step = tuple[str, str, list]
+
+
+def _plan(desc: Any, keys: frozenset[str] | None) -> list[_Step]:
+    """The steps that flatten a message of this descriptor, only into `keys` if given (None: all)."""
+    plan: list[_Step] = []
+    for f in desc.fields:
+        if f.message_type is None or f.message_type.full_name == "google.protobuf.Timestamp":
+            if keys is not None and f.name not in keys:
+                continue
+            if f.message_type is not None:
+                if not _is_repeated(f):
+                    plan.append(("stamp", f.name, []))
+            else:
+                plan.append(("list" if _is_repeated(f) else "value", f.name, []))
+            continue
+        inner = None if keys is None else frozenset(k[len(f.name) + 1:] for k in keys if k.startswith(f.name + "."))
+        if inner is not None and not inner:
+            continue
+        plan.append(("rows" if _is_repeated(f) else "message", f.name, _plan(f.message_type, inner)))
+    return plan
+
+
+def _plan_keys(plan: list[_Step]) -> list[str]:
+    """The keys a plan gives."""
+    out: list[str] = []
+    for kind, name, sub in plan:
+        out.extend([name] if kind in ("value", "list", "stamp") else [f"{name}.{k}" for k in _plan_keys(sub)])
     return out
 
 
-def _flat_keys(desc: Any) -> list[str]:
-    """The keys _proto_dict gives a message of this descriptor."""
-    keys: list[str] = []
-    for f in desc.fields:
-        if f.message_type is None or f.message_type.full_name == "google.protobuf.Timestamp":
-            keys.append(f.name)
+def _proto_dict(msg: Any, plan: list[_Step]) -> dict[str, Any]:
+    """One message flattened (see above)."""
+    out: dict[str, Any] = {}
+    for kind, name, sub in plan:
+        value = getattr(msg, name)
+        if kind == "value":
+            out[name] = value
+        elif kind == "list":
+            out[name] = list(value)
+        elif kind == "stamp":
+            out[name] = value.seconds * 1_000_000_000 + value.nanos
+        elif kind == "message":
+            for k, v in _proto_dict(value, sub).items():
+                out[f"{name}.{k}"] = v
+        elif all(step[0] == "value" for step in sub):  # rows of scalars: straight to one list per subfield
+            for _, k, _ in sub:
+                out[f"{name}.{k}"] = [getattr(v, k) for v in value]
         else:
-            keys.extend(f"{f.name}.{sub}" for sub in _flat_keys(f.message_type))
-    return keys
+            rows = [_proto_dict(v, sub) for v in value]
+            for k in _plan_keys(sub):
+                out[f"{name}.{k}"] = [r[k] for r in rows]
+    return out
+
+
+def _flat_columns(msgs: list[Any], plan: list[_Step]) -> dict[str, list[Any]]:
+    """Per flattened key, its values over the messages."""
+    rows = [_proto_dict(m, plan) for m in msgs]
+    return {k: [r[k] for r in rows] for k in _plan_keys(plan)}
 
 
 def _is_repeated(f: Any) -> bool:
@@ -381,31 +478,173 @@ def _array(values: list[Any]) -> np.ndarray:
 
 # ---- series for the metrics -----------------------------------------------------------------------
 
+def _sources(path: Path, names: Iterable[str], optional: Iterable[str],
+             fields_of: Callable[[str], Iterable[str] | None]) -> dict[str, tuple[str, str]]:
+    """Series name -> (topic, key) for "t", the names and the optional names the recording has (fields_of:
+    a topic's column names, None without the topic); RecordingError naming the topic and field of each
+    series it lacks, unless optional."""
+    required = list(dict.fromkeys(["t", *names]))
+    sources: dict[str, tuple[str, str]] = {}
+    missing = []
+    for n in dict.fromkeys([*required, *optional]):
+        topic, key = SERIES[n]
+        fields = fields_of(topic)
+        if fields is not None and key in fields:
+            sources[n] = (topic, key)
+        elif n in required:
+            missing.append(f"{n} ({topic}.{key})")
+    if missing:
+        raise RecordingError(f"{path}: the recording has no {', '.join(missing)}")
+    return sources
+
+
+def _common_ticks(log_times: Iterable[np.ndarray]) -> np.ndarray:
+    """The log times present in every topic (each array sorted, without repeats)."""
+    common: np.ndarray | None = None
+    for lt in log_times:
+        common = lt if common is None else np.intersect1d(common, lt, assume_unique=True)
+    return common if common is not None else np.zeros(0, dtype=np.int64)
+
+
+def _pick(sources: dict[str, tuple[str, str]], topics: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]],
+          common: np.ndarray) -> dict[str, np.ndarray]:
+    """The series at the ticks `common`, from each topic's (log times, columns)."""
+    out: dict[str, np.ndarray] = {}
+    for n, (topic, key) in sources.items():
+        log_time_ns, fields = topics[topic]
+        a = fields[key][np.searchsorted(log_time_ns, common)]
+        out[n] = a.astype(bool) if n in BOOLEAN_SERIES else a
+    return out
+
+
 def aligned_series(rec: Recording, names: Iterable[str], *, missing_ok: bool = False) -> dict[str, np.ndarray]:
     """The named SERIES at the ticks present in every topic they come from (a killed run may end in
     the middle of a tick), row i at time series["t"][i]. Raises RecordingError naming the topic and
     field of a series the recording lacks, unless missing_ok (then it is left out)."""
-    names = list(dict.fromkeys(["t", *names]))
-    sources: dict[str, tuple[str, str]] = {}
-    missing = []
-    for n in names:
-        topic, key = SERIES[n]
-        if topic in rec.topics and key in rec.topics[topic].fields:
-            sources[n] = (topic, key)
-        else:
-            missing.append(f"{n} ({topic}.{key})")
-    if "t" not in sources or (missing and not missing_ok):
-        raise RecordingError(f"{rec.path}: the recording has no {', '.join(missing)}")
-    topics = sorted({topic for topic, _ in sources.values()})
-    common = rec[topics[0]].log_time_ns
-    for tp in topics[1:]:
-        common = np.intersect1d(common, rec[tp].log_time_ns, assume_unique=True)
-    out: dict[str, np.ndarray] = {}
-    for n, (topic, key) in sources.items():
-        tp = rec[topic]
-        a = tp[key][np.searchsorted(tp.log_time_ns, common)]
-        out[n] = a.astype(bool) if n in BOOLEAN_SERIES else a
-    return out
+    names = list(names)
+    sources = _sources(rec.path, [] if missing_ok else names, names,
+                       lambda tp: rec.topics[tp].fields if tp in rec.topics else None)
+    topics = {tp: (rec[tp].log_time_ns, rec[tp].fields) for tp in sorted({tp for tp, _ in sources.values()})}
+    return _pick(sources, topics, _common_ticks(lt for lt, _ in topics.values()))
+
+
+class SeriesStream:
+    """The named SERIES of a recording chunk by chunk, in one linear pass that holds only the messages of
+    the chunk being put together: aligned_series(read_recording(path), names) without the whole file in
+    memory (a 600 s recording is 2.4 million messages).
+
+        stream = SeriesStream(path, METRICS_SERIES, optional=["safety_distance_t"])
+        for chunk in stream:        # name -> array, chunk_ticks rows (the last chunk fewer)
+            ...
+        stream.info.complete, stream.info.problem, stream.names
+
+    Row i of the concatenated chunks is row i of aligned_series: the ticks present in every topic the
+    series come from, in log-time order. Chunks are the runner's (SERIES_CHUNK ticks from the first), so
+    that metrics fed chunk by chunk add up in the runner's order: bit for bit its metrics file.
+    `info` fills as the scan goes: its metadata before the first chunk (nscbf writes them before any
+    message), complete and problem at the end. Which series the recording has (`names`) is settled at the
+    first chunk: a topic with no message by then counts as absent (every nscbf channel of the series writes
+    at tick 0). Messages of a topic must come in log-time order (a recorder writes them so); one that comes
+    after its tick was given out is a RecordingError. `peak_buffered` (messages held at once) shows the memory
+    bound: chunk_ticks plus what one file chunk (100 ms) holds, per topic, whatever the length."""
+
+    def __init__(self, path: str | Path, names: Iterable[str], *, optional: Iterable[str] = (),
+                 chunk_ticks: int = SERIES_CHUNK) -> None:
+        if chunk_ticks < 1:
+            raise ValueError(f"chunk_ticks must be >= 1, got {chunk_ticks}")
+        self.info = RecordingInfo(Path(path))
+        self.required = list(dict.fromkeys(["t", *names]))
+        self.optional = [n for n in dict.fromkeys(optional) if n not in self.required]
+        self.chunk_ticks = chunk_ticks
+        self.names: list[str] | None = None  # the series present, once settled
+        self.peak_buffered = 0
+        # topic -> the fields to decode (with what derived ones are made of)
+        self._keys: dict[str, set[str]] = defaultdict(set)
+        for n in [*self.required, *self.optional]:
+            topic, key = SERIES[n]
+            if key != TICK_TIME:
+                self._keys[topic].update([key, *DERIVED_FROM.get((topic, key), ())])
+            else:
+                self._keys[topic]  # noqa: B018 (the topic is read, for its times)
+
+    def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
+        factory = DecoderFactory()
+        buffers: dict[str, _Buffer] = {}
+        self._sources: dict[str, tuple[str, str]] | None = None
+        self._given_until = -1  # log time of the last tick given out
+        check_every = max(1, self.chunk_ticks // 4)
+        for ch, schema, msg in _messages(self.info):
+            buf = buffers.get(ch.topic)
+            if buf is None:
+                if ch.topic not in self._keys or self._sources is not None:  # not wanted, or too late: absent
+                    continue
+                buf = buffers[ch.topic] = _Buffer(ChannelDecoder(self.info.path, ch, schema, factory,
+                                                                 frozenset(self._keys[ch.topic])))
+            if msg.log_time <= self._given_until:
+                raise RecordingError(f"{self.info.path}: {ch.topic}: a message at t = {msg.log_time / 1e9:.6f} s "
+                                     "comes after its tick was read (messages out of log-time order: "
+                                     "read_recording reads such a file whole)")
+            buf.append(msg)
+            if len(buf) % check_every == 0 and all(len(b) >= self.chunk_ticks for b in buffers.values()):
+                self.peak_buffered = max(self.peak_buffered, sum(len(b) for b in buffers.values()))
+                yield from self._give(buffers, final=False)
+        self.peak_buffered = max(self.peak_buffered, sum(len(b) for b in buffers.values()))
+        yield from self._give(buffers, final=True)
+
+    def _settle(self, buffers: dict[str, _Buffer]) -> dict[str, tuple[str, str]]:
+        """Which series the recording has, from the topics seen so far and their first message's columns."""
+        dt = _metadata_dt(self.info.metadata)
+        fields = {tp: b.decoder.columns(b.messages[:1], np.zeros(1, dtype=np.int64), dt).keys()
+                  for tp, b in buffers.items()}
+        sources = _sources(self.info.path, self.required, self.optional, fields.get)
+        self.names = list(sources)
+        for tp in set(buffers) - {tp for tp, _ in sources.values()}:
+            del buffers[tp]
+        return sources
+
+    def _give(self, buffers: dict[str, _Buffer], final: bool) -> Iterator[dict[str, np.ndarray]]:
+        """Every whole chunk of ticks that every topic has passed (final: every tick left)."""
+        if self._sources is None:
+            self._sources = self._settle(buffers)
+        for b in buffers.values():
+            b.sort()
+        # a tick up to the earliest of the topics' latest times is complete in every topic
+        settled = min(b.log_time_ns[-1] for b in buffers.values()) if buffers and not final else None
+        common = _common_ticks(b.log_time_ns if settled is None else b.log_time_ns[b.log_time_ns <= settled]
+                               for b in buffers.values())
+        dt = _metadata_dt(self.info.metadata)
+        n = common.size if final else common.size - common.size % self.chunk_ticks
+        for start in range(0, n, self.chunk_ticks):
+            ticks = common[start:start + self.chunk_ticks]
+            topics = {tp: b.take_until(ticks[-1], dt) for tp, b in buffers.items()}
+            self._given_until = int(ticks[-1])
+            yield _pick(self._sources, topics, ticks)
+
+
+class _Buffer:
+    """One topic's messages not yet given out, in log-time order once sorted."""
+
+    def __init__(self, decoder: ChannelDecoder) -> None:
+        self.decoder = decoder
+        self.messages: list[Message] = []
+        self.log_time_ns = np.zeros(0, dtype=np.int64)
+
+    def __len__(self) -> int:
+        return len(self.messages)
+
+    def append(self, msg: Message) -> None:
+        self.messages.append(msg)
+
+    def sort(self) -> None:
+        self.messages.sort(key=lambda m: m.log_time)
+        self.log_time_ns = np.fromiter((m.log_time for m in self.messages), dtype=np.int64, count=len(self.messages))
+
+    def take_until(self, log_time_ns: int, dt: float | None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        """Removes the (sorted) messages up to log_time_ns; returns their log times and columns."""
+        k = int(np.searchsorted(self.log_time_ns, log_time_ns, side="right"))
+        msgs, self.messages = self.messages[:k], self.messages[k:]
+        times, self.log_time_ns = self.log_time_ns[:k], self.log_time_ns[k:]
+        return times, self.decoder.columns(msgs, times, dt)
 
 
 def series_for_metrics(rec: Recording) -> dict[str, np.ndarray]:

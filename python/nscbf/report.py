@@ -7,7 +7,13 @@ For every `*.mcap` in DIR (a run of one variant, `<scenario>.mcap`, or of all th
   <scenario>-fig4.png    per scenario: |q - q_mid| of each variant recorded (the paper's Fig. 4)
   table1.md              the Table I analog for every recording beside the paper's values
 Every number comes from the recording alone (metrics recomputed with nscbf.metrics.compute_metrics).
-Each figure is built by a function returning a matplotlib Figure, so tests can read its lines' data.
+Memory does not grow with the recordings' length: each is read in one pass, and every curve is drawn from
+the extremes of at most 2,048 bins of ticks (at least one bin per pixel column, so it looks the same as
+drawn tick by tick; a recording of at most 2,048 ticks is drawn tick by tick).
+
+How: nscbf.recording.SeriesStream gives the series chunk by chunk, nscbf.metrics.EpisodeMetrics takes
+them, nscbf.decimate.Decimator keeps per bin the first, smallest, largest and last value. Each figure is
+built by a function returning a matplotlib Figure, so tests can read its lines' data.
 """
 
 from __future__ import annotations
@@ -21,9 +27,10 @@ from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
+from nscbf.decimate import MAX_BINS, Decimator
 from nscbf.errors import NscbfError
-from nscbf.metrics import compute_metrics, intervals
-from nscbf.recording import Recording, RecordingError, aligned_series, metrics_params, read_recording, series_for_metrics
+from nscbf.metrics import EpisodeMetrics, Runs
+from nscbf.recording import METRICS_SERIES, RecordingError, RecordingInfo, SeriesStream, metrics_params
 
 if TYPE_CHECKING:  # matplotlib is imported when a figure is drawn: `nscbf --help` stays fast
     from matplotlib.axes import Axes
@@ -40,6 +47,8 @@ ACTIVE_COLOUR, INFEASIBLE_COLOUR = "#ffd92f", "tab:red"
 DPI = 130
 #: Series the figures plot besides those of the metrics (drawn when the recording has them).
 PLOTTED = ("truth_h_min", "k_applied", "d_applied", "k_n", "d_n")
+#: Series drawn as they are recorded (Fig. 3), besides the derived centre, safety_distance and q_mid_dist.
+DRAWN = ("truth_h_min", "ctrl_h_min", "k_applied", "d_applied", "k_n", "d_n")
 
 
 class ReportError(NscbfError, ValueError):
@@ -48,12 +57,18 @@ class ReportError(NscbfError, ValueError):
 
 @dataclass
 class Episode:
-    """One recording with what the figures need: per-tick series, metrics and their parameters."""
+    """One recording with what the figures need: its metrics and their parameters, the infeasible
+    intervals, and the plotted series decimated (`plot`: DRAWN as recorded, "centre" and
+    "safety_distance" per link, "q_mid_dist" = |q - q_mid| from /joint_states)."""
 
-    rec: Recording
-    series: dict[str, np.ndarray]
+    rec: RecordingInfo
+    ticks: int
+    t_start: float
+    t_end: float  # the end of the last tick
     metrics: dict[str, Any]
     params: dict[str, Any]
+    plot: Decimator
+    infeasible: list[list[float]]
 
     @property
     def stem(self) -> str:
@@ -65,17 +80,41 @@ class Episode:
         return f"{self.rec.scenario}, {variant_label(self.rec.variant)}{incomplete}"
 
 
-def load_episode(path: Path) -> Episode:
-    """Reads one recording and recomputes its metrics (RecordingError if it cannot be used)."""
-    rec = read_recording(path)
-    if "/truth" not in rec.topics or len(rec["/truth"]) == 0:
-        raise RecordingError(f"{path}: no /truth messages: nothing to plot")
-    params = metrics_params(rec)
-    series = series_for_metrics(rec)
-    if series["t"].size == 0:
+def load_episode(path: Path, max_bins: int = MAX_BINS) -> Episode:
+    """Reads one recording in one pass, recomputing its metrics and decimating its plotted series to at
+    most max_bins bins (RecordingError if it cannot be used)."""
+    stream = SeriesStream(path, METRICS_SERIES, optional=("safety_distance_t", *PLOTTED))
+    plot = Decimator(max_bins)
+    infeasible = Runs()
+    acc: EpisodeMetrics | None = None
+    params: dict[str, Any] = {}
+    t_start = t_last = 0.0
+    for chunk in stream:
+        t = chunk["t"]
+        if acc is None:
+            params = metrics_params(stream.info)
+            acc = EpisodeMetrics(**params)
+            t_start = float(t[0])
+        acc.add(chunk)
+        infeasible.add(chunk["qp_infeasible"], t)
+        plot.add(t, _plotted(chunk, params))
+        t_last = float(t[-1])
+    if acc is None:
         raise RecordingError(f"{path}: no tick is complete in every channel: nothing to plot")
-    series.update(aligned_series(rec, PLOTTED, missing_ok=True))
-    return Episode(rec, series, compute_metrics(series, **params), params)
+    t_end = t_last + params["dt"]
+    return Episode(stream.info, acc.n, t_start, t_end, acc.result(), params, plot, infeasible.intervals(t_end))
+
+
+def _plotted(chunk: dict[str, np.ndarray], params: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The series the figures draw, of one chunk."""
+    centre = chunk["centre"]
+    # D_s,i per tick: with several body parts it is that of the part /truth reports at the link
+    ds = chunk["safety_distance_t"] if "safety_distance_t" in chunk else np.broadcast_to(
+        np.asarray(params["safety_distance"], float).reshape(-1)[-centre.shape[1]:], centre.shape)
+    out = {name: chunk[name] for name in DRAWN if name in chunk}
+    out.update(centre=centre, safety_distance=ds,
+               q_mid_dist=np.linalg.norm(chunk["q"] - np.asarray(params["q_mid"]), axis=1))
+    return out
 
 
 def variant_label(variant: str) -> str:
@@ -99,41 +138,40 @@ def _figure(figsize: tuple[float, float]) -> Figure:
     return Figure(figsize=figsize, dpi=DPI, layout="constrained")
 
 
-def _line(ax: Axes, gid: str, x: np.ndarray, y: np.ndarray, **kw: Any) -> None:
-    """A data line tagged with the name of its series (tests find it by gid)."""
-    (line,) = ax.plot(x, y, **kw)
+def _line(ax: Axes, gid: str, curve: tuple[np.ndarray, np.ndarray], **kw: Any) -> None:
+    """A data line (x, y) tagged with the name of its series (tests find it by gid)."""
+    (line,) = ax.plot(*curve, **kw)
     line.set_gid(gid)
 
 
 def fig3_figure(ep: Episode) -> Figure:
     """The paper's Fig. 3: h_min (truth and the controller's), k_n + dk_n, d_n + dd_n over t, the QP's
     active intervals shaded yellow (infeasible ticks red)."""
-    s, t = ep.series, ep.series["t"]
+    s = ep.plot
     fig = _figure((8, 7))
     axes = fig.subplots(3, 1, sharex=True)
     active = ep.metrics["qp_active_intervals"]
-    infeasible = intervals(s["qp_infeasible"], t, float(t[-1] + ep.params["dt"]))
     for i, ax in enumerate(axes):
         _shade(ax, "active", active, "QP constraint (34) active" if i == 0 else None)
-        _shade(ax, "infeasible", infeasible, "QP infeasible: fallback" if i == 0 else None)
+        _shade(ax, "infeasible", ep.infeasible, "QP infeasible: fallback" if i == 0 else None)
         ax.grid(True, alpha=0.3)
     ax_h, ax_k, ax_d = axes
     ax_h.axhline(0.0, color="black", lw=0.8)
     if "truth_h_min" in s:
-        _line(ax_h, "truth_h_min", t, s["truth_h_min"], color="tab:blue", lw=1.6, label="h_min, MuJoCo truth")
-    _line(ax_h, "ctrl_h_min", t, s["ctrl_h_min"], color="tab:red", lw=1.0, ls="--", label="h_min, controller")
+        _line(ax_h, "truth_h_min", s.curve("truth_h_min"), color="tab:blue", lw=1.6, label="h_min, MuJoCo truth")
+    _line(ax_h, "ctrl_h_min", s.curve("ctrl_h_min"), color="tab:red", lw=1.0, ls="--", label="h_min, controller")
     ax_h.set_ylabel("h_min (m/s)")
     ax_h.legend(loc="best", fontsize=8)
     for ax, applied, nominal, sym, unit in ((ax_k, "k_applied", "k_n", "k", "Nm/rad"),
                                             (ax_d, "d_applied", "d_n", "d", "Nms/rad")):
         if nominal in s:
-            _line(ax, nominal, t, s[nominal], color="grey", lw=1.0, ls=":", label=f"{sym}_n (nominal)")
+            _line(ax, nominal, s.curve(nominal), color="grey", lw=1.0, ls=":", label=f"{sym}_n (nominal)")
         if applied in s:
-            _line(ax, applied, t, s[applied], color="tab:blue", lw=1.6, label=f"{sym}_n + Δ{sym}_n (applied)")
+            _line(ax, applied, s.curve(applied), color="tab:blue", lw=1.6, label=f"{sym}_n + Δ{sym}_n (applied)")
         ax.set_ylabel(f"{sym}_n + Δ{sym}_n ({unit})")
         ax.legend(loc="best", fontsize=8)
     ax_d.set_xlabel("t (s)")
-    ax_d.set_xlim(float(t[0]), float(t[-1] + ep.params["dt"]))
+    ax_d.set_xlim(ep.t_start, ep.t_end)
     fig.suptitle(f"Fig. 3 analog: {ep.title}")
     return fig
 
@@ -141,37 +179,38 @@ def fig3_figure(ep: Episode) -> Figure:
 def distances_figure(ep: Episode) -> Figure:
     """Head-centre-to-segment distance D_i per link capsule (MuJoCo truth), its safety distance
     D_s,i = r_i + r_o dashed, the QP's active intervals shaded."""
-    s, t = ep.series, ep.series["t"]
-    centre = s["centre"]
-    # D_s,i per tick: with several body parts it is that of the part /truth reports at the link
-    ds_t = s["safety_distance_t"] if "safety_distance_t" in s else \
-        np.broadcast_to(np.asarray(ep.params["safety_distance"], float).reshape(-1)[-centre.shape[1]:], centre.shape)
-    ds = ds_t.min(axis=0)
-    links = ep.rec.links or [f"capsule {i}" for i in range(centre.shape[1])]
+    s = ep.plot
+    n_links = s.columns("centre")
+    ds = np.array([s.min("safety_distance", i) for i in range(n_links)])
+    links = ep.rec.links or [f"capsule {i}" for i in range(n_links)]
     cols = 4
-    rows = -(-centre.shape[1] // cols)
+    rows = -(-n_links // cols)
     fig = _figure((11, 2.8 * rows + 0.9))
     axes = np.atleast_1d(fig.subplots(rows, cols, sharex=True, sharey=True)).ravel()
-    top = float(np.nanmax(centre)) if centre.size else 1.0
+    top = float(np.nanmax([s.max("centre", i) for i in range(n_links)]))
     for i, ax in enumerate(axes):
-        if i >= centre.shape[1]:
+        if i >= n_links:
             ax.set_visible(False)
             continue
         first = i == 0
         if ep.rec.variant == "ns_qp":  # only ns_qp applies the QP; the others only evaluate its rows
             _shade(ax, "active", ep.metrics["qp_active_intervals"], "QP constraint (34) active" if first else None)
-        ax.fill_between(t, centre[:, i], ds_t[:, i], where=centre[:, i] < ds_t[:, i], color=INFEASIBLE_COLOUR,
-                        alpha=0.35, lw=0, label="D_i < D_s,i" if first else None)
-        _line(ax, f"centre[{i}]", t, centre[:, i], color="tab:blue", lw=1.4,
+        # per bin from its first to its last tick, between the smallest D_i and the largest D_s,i
+        t0, t1, d_lo, _ = s.bins("centre", i)
+        _, _, _, ds_hi = s.bins("safety_distance", i)
+        below = np.repeat(d_lo < ds_hi, 2)
+        ax.fill_between(np.c_[t0, t1].ravel(), np.repeat(d_lo, 2), np.repeat(ds_hi, 2), where=below,
+                        color=INFEASIBLE_COLOUR, alpha=0.35, lw=0, label="D_i < D_s,i" if first else None)
+        _line(ax, f"centre[{i}]", s.curve("centre", i), color="tab:blue", lw=1.4,
               label="D_i: head centre to link segment (MuJoCo truth)" if first else None)
-        _line(ax, f"safety_distance[{i}]", t, ds_t[:, i], color="tab:red", ls="--", lw=1.0,
+        _line(ax, f"safety_distance[{i}]", s.curve("safety_distance", i), color="tab:red", ls="--", lw=1.0,
               label="D_s,i = r_i + r_o (safety distance)" if first else None)
-        ax.set_title(f"{links[i]}\nD_s,i = {ds[i]:.3f} m, min D_i = {np.nanmin(centre[:, i]):.3f} m", fontsize=8)
+        ax.set_title(f"{links[i]}\nD_s,i = {ds[i]:.3f} m, min D_i = {s.min('centre', i):.3f} m", fontsize=8)
         ax.set_ylim(0.0, 1.05 * max(top, float(ds.max())))
         ax.grid(True, alpha=0.3)
         if i % cols == 0:
             ax.set_ylabel("D_i (m)")
-        if i >= centre.shape[1] - cols:
+        if i >= n_links - cols:
             ax.set_xlabel("t (s)")
     fig.legend(loc="outside lower center", ncols=4, fontsize=8)
     fig.suptitle(f"Head-to-link distances: {ep.title}")
@@ -197,10 +236,9 @@ def fig4_figure(scenario: str, episodes: Sequence[Episode]) -> Figure:
     for ep in sorted(episodes, key=episode_order):
         v = ep.rec.variant
         label = variant_label(v) + (f", {ep.stem}" if stems_per_variant[v] > 1 else "")
-        dist = np.linalg.norm(ep.series["q"] - np.asarray(ep.params["q_mid"]), axis=1)
-        _line(ax, f"q_mid_dist:{ep.stem}", ep.series["t"], dist, color=VARIANTS.get(v, ("", None))[1], lw=1.6,
+        _line(ax, f"q_mid_dist:{ep.stem}", ep.plot.curve("q_mid_dist"), color=VARIANTS.get(v, ("", None))[1], lw=1.6,
               label=label)
-    ax.set_xlim(0.0, max(float(ep.series["t"][-1] + ep.params["dt"]) for ep in episodes))
+    ax.set_xlim(0.0, max(ep.t_end for ep in episodes))
     ax.set_xlabel("t (s)")
     ax.set_ylabel("|q - q_mid| (rad)")
     ax.grid(True, alpha=0.3)
@@ -259,7 +297,7 @@ def report(directory: str | Path, out: str | Path | None = None) -> list[Path]:
     episodes = sorted((load_episode(f) for f in files), key=episode_order)
     for ep in episodes:
         if not ep.rec.complete:
-            print(f"nscbf: warning: {ep.rec.path}: {ep.rec.problem}; using its first {ep.series['t'].size} "
+            print(f"nscbf: warning: {ep.rec.path}: {ep.rec.problem}; using its first {ep.ticks} "
                   "ticks", file=sys.stderr)
     out_dir = Path(out) if out is not None else directory / "report"
     if out_dir.exists() and not out_dir.is_dir():
@@ -287,7 +325,7 @@ def report(directory: str | Path, out: str | Path | None = None) -> list[Path]:
     return written
 
 
-REPORT_DESCRIPTION = __doc__.split("\n", 2)[2].rsplit("Each figure", 1)[0].strip()
+REPORT_DESCRIPTION = __doc__.split("\n", 2)[2].split("\nHow:", 1)[0].strip()
 
 
 def add_report_parser(subparsers: Any) -> argparse.ArgumentParser:

@@ -49,7 +49,7 @@ import nscbf
 from nscbf import scenario as scn
 from nscbf import visuals
 from nscbf.errors import EpisodeError, PlantError, ScenarioError
-from nscbf.metrics import EpisodeMetrics, MainTaskDeviation, json_ready
+from nscbf.metrics import SERIES_CHUNK, EpisodeMetrics, MainTaskDeviation, json_ready
 from nscbf.recording import PARTIAL_SUFFIX
 from nscbf.signals import signals_deferred
 from nscbf.people import PartMotion, controller_obstacles, part_motion
@@ -361,8 +361,6 @@ def metadata(sc: scn.Scenario, variant: str, links: list[str], controller: Any, 
     }
 
 
-#: Ticks per chunk of the series the runner takes from the stepper and feeds to the online metrics.
-SERIES_CHUNK = 4096
 
 
 def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, progress: bool = True,
