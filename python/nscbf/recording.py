@@ -8,7 +8,7 @@
     rec.log                         # /log entries (time, level, message)
     metrics = compute_metrics(series_for_metrics(rec), **metrics_params(rec))
 
-read_recording holds every message (about 1 GB per simulated minute once decoded). For long recordings,
+read_recording holds every message (about 1 GB per simulated minute at 1 kHz). For long recordings,
 SeriesStream gives the same series chunk by chunk, holding about one chunk:
 
     stream = SeriesStream("recordings/join_boxes.mcap", METRICS_SERIES, optional=["safety_distance_t"])
