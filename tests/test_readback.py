@@ -206,12 +206,17 @@ def test_metrics_streamed_from_the_mcap_equal_the_metrics_file_bit_for_bit(episo
         assert again == {k: written[k] for k in again}, variant
 
 
-def test_a_stream_missing_a_series_names_it(episode, monkeypatch) -> None:
+def test_a_stream_missing_a_series_names_it(episode, monkeypatch, tmp_path) -> None:
     from nscbf import recording
 
     monkeypatch.setitem(recording.SERIES, "nonexistent", ("/truth", "nowhere"))
     with pytest.raises(RecordingError, match=r"has no nonexistent \(/truth.nowhere\)"):
         list(SeriesStream(episode.mcap_path, ["q", "nonexistent"]))
+    early = tmp_path / "early.mcap.partial"  # cut inside the meshes, before any tick
+    early.write_bytes(episode.mcap_path.read_bytes()[:200_000])
+    with pytest.raises(RecordingError, match="early.mcap.partial: no /joint_states, /truth messages, no tick to "
+                                             "read; the file ends inside a record"):
+        list(SeriesStream(early, ["q"]))
     stream = SeriesStream(episode.mcap_path, ["q"], optional=["nonexistent", "fallback_ticks"])
     next(iter(stream))
     assert stream.names == ["t", "q", "fallback_ticks"]  # an optional one is left out

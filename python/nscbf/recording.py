@@ -593,6 +593,10 @@ class SeriesStream:
 
     def _settle(self, buffers: dict[str, _Buffer]) -> dict[str, tuple[str, str]]:
         """Which series the recording has, from the topics seen so far and their first message's columns."""
+        absent = sorted({SERIES[n][0] for n in self.required} - buffers.keys())
+        if absent:
+            cut = "" if self.info.complete else f"; {self.info.problem or 'no footer'}"
+            raise RecordingError(f"{self.info.path}: no {', '.join(absent)} messages, no tick to read{cut}")
         dt = _metadata_dt(self.info.metadata)
         fields = {tp: b.decoder.columns(b.messages[:1], np.zeros(1, dtype=np.int64), dt).keys()
                   for tp, b in buffers.items()}
