@@ -7,7 +7,7 @@
 use nalgebra::{Isometry3, Matrix6, Vector3, Vector6};
 
 use crate::spatial::{self, ang, cross_force, cross_motion, join, lin};
-use crate::{Mat3x7, Mat6x7, RobotData, RobotModel, Vec7, NV};
+use crate::{Mat3x7, Mat6x7, Mat7, Mat7x6, RobotData, RobotModel, Vec7, NV};
 
 impl RobotModel {
     /// Forward kinematics at `q`: every frame pose, the tip pose and the tip Jacobian.
@@ -129,6 +129,39 @@ impl RobotModel {
         lin(a) + ang(a).cross(p_world) + w.cross(&p_dot)
     }
 
+    /// The body that carries `frame` (the last joint moving it): the index into [`Self::body_motions`] and
+    /// [`Self::body_inverse_inertia_jacobians`]; None for frames that do not move.
+    pub fn frame_body(&self, frame: usize) -> Option<usize> {
+        self.moved_by(frame).checked_sub(1)
+    }
+
+    /// For joint rates `w`, every body's spatial motion `[omega; v_O]` (world, about the origin): the
+    /// prefix sums of S_j w_j over the joints that move it. A point p fixed on the body then moves at
+    /// J_p w = v_O + omega x p ([`point_motion`]); with w = qd these are the body velocities. Computing
+    /// them once per tick makes J_p w of every point of every body a cross product. Needs
+    /// update_kinematics.
+    pub fn body_motions(&self, data: &RobotData, w: &Vec7) -> [Vector6<f64>; NV] {
+        let mut out = [Vector6::zeros(); NV];
+        let mut v = Vector6::zeros();
+        for (j, o) in out.iter_mut().enumerate() {
+            v += data.motion[j] * w[j];
+            *o = v;
+        }
+        out
+    }
+
+    /// Per body b, K_b = M^-1 [S_0 .. S_b 0 ..]^T (NV x 6), written into `out`: for a force n at a point p
+    /// fixed on body b, M^-1 J_p^T n = K_b [p x n; n] (n's spatial force about the origin), so that the
+    /// seven matrices (prefix sums of outer products, 294 multiply-adds) serve every point. `mass_inv` is
+    /// M^-1 at `data`'s q. Needs update_kinematics.
+    pub fn body_inverse_inertia_jacobians(&self, data: &RobotData, mass_inv: &Mat7, out: &mut [Mat7x6; NV]) {
+        let mut k = Mat7x6::zeros();
+        for (j, o) in out.iter_mut().enumerate() {
+            k += mass_inv.column(j) * data.motion[j].transpose();
+            *o = k;
+        }
+    }
+
     /// Inverse dynamics by RNEA: tau = M qdd + C qd + G at (q, qd, qdd). Leaves the kinematics and
     /// velocities of `data` at (q, qd) but does not touch `mass`, `coriolis`, `gravity`, `jdot_qd`.
     pub fn inverse_dynamics(&self, data: &mut RobotData, q: &Vec7, qd: &Vec7, qdd: &Vec7) -> Vec7 {
@@ -204,4 +237,15 @@ impl RobotModel {
             );
         }
     }
+}
+
+/// Velocity of the point `p` (world) of a body whose spatial motion is `motion` ([`RobotModel::body_motions`]):
+/// v_O + omega x p.
+pub fn point_motion(motion: &Vector6<f64>, p: &Vector3<f64>) -> Vector3<f64> {
+    lin(motion) + ang(motion).cross(p)
+}
+
+/// `[p x n; n]`: the spatial force (about the world origin) of the force `n` applied at the point `p`.
+pub fn point_force(p: &Vector3<f64>, n: &Vector3<f64>) -> Vector6<f64> {
+    join(&p.cross(n), n)
 }

@@ -24,6 +24,7 @@ use std::path::Path;
 
 use nalgebra::{Isometry3, Matrix3, Matrix6, SMatrix, SVector, Unit, Vector3, Vector6};
 
+pub use dynamics::{point_force, point_motion};
 pub use error::ModelError;
 
 /// Number of joints (degrees of freedom), fixed at compile time.
@@ -36,6 +37,8 @@ pub type Mat7 = SMatrix<f64, NV, NV>;
 pub type Mat6x7 = SMatrix<f64, 6, NV>;
 /// A 3 x NV point Jacobian.
 pub type Mat3x7 = SMatrix<f64, 3, NV>;
+/// An NV x 6 map from a spatial force to joint space (see [`RobotModel::body_inverse_inertia_jacobians`]).
+pub type Mat7x6 = SMatrix<f64, NV, 6>;
 
 /// A collision capsule: the segment `a`-`b` in the frame `frame`, inflated by `radius`.
 #[derive(Debug, Clone, PartialEq)]

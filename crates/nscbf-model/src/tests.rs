@@ -128,6 +128,36 @@ fn jacobians_match_finite_differences_of_forward_kinematics() {
 }
 
 #[test]
+fn body_motions_and_inverse_inertia_jacobians_equal_the_point_jacobians_products() {
+    // Against the point Jacobian J_p of a point fixed on each frame: J_p w = point_motion(V_b(w), p) and
+    // M^-1 J_p^T n = K_b [p x n; n], for random w and n (the safety rows' per-body shortcut).
+    let m = panda();
+    let mut d = RobotData::new(&m);
+    let mut rng = StdRng::seed_from_u64(11);
+    let mut k = [Mat7x6::zeros(); NV];
+    for (q, qd) in states(&m, 50) {
+        m.update(&mut d, &q, &qd);
+        let mass_inv = d.mass.cholesky().map(|c| c.inverse()).unwrap_or_else(Mat7::zeros);
+        let w = Vec7::from_fn(|_, _| rng.random_range(-2.0..2.0));
+        let motions = m.body_motions(&d, &w);
+        m.body_inverse_inertia_jacobians(&d, &mass_inv, &mut k);
+        for frame in 0..m.frame_names().len() {
+            let p = d.frame_poses[frame] * nalgebra::Point3::new(0.05, -0.03, 0.08);
+            let n = Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+            let mut pj = Mat3x7::zeros();
+            m.point_jacobian(&d, frame, &p.coords, &mut pj);
+            let (v, a) = match m.frame_body(frame) {
+                Some(b) => (point_motion(&motions[b], &p.coords), k[b] * point_force(&p.coords, &n)),
+                None => (Vector3::zeros(), Vec7::zeros()),
+            };
+            let (v_ref, a_ref) = (pj * w, mass_inv * (pj.transpose() * n));
+            assert!((v - v_ref).amax() < 1e-12 * (1.0 + v_ref.amax()), "frame {frame}: {v} vs {v_ref}");
+            assert!((a - a_ref).amax() < 1e-12 * (1.0 + a_ref.amax()), "frame {frame}: {a} vs {a_ref}");
+        }
+    }
+}
+
+#[test]
 fn jdot_qd_matches_finite_differences_of_the_jacobian() {
     let m = panda();
     let (mut d, mut dp, mut dm) = (RobotData::new(&m), RobotData::new(&m), RobotData::new(&m));

@@ -3,7 +3,7 @@
 //! docs/safety.md; the code follows it term by term.
 
 use nalgebra::Vector3;
-use nscbf_model::{Mat3x7, Vec7};
+use nscbf_model::{Mat3x7, Mat7, Vec7};
 
 use super::capsule::{ClosestPoint, WorldSegment};
 use super::settings::{ObstacleMotion, SafetySettings};
@@ -11,12 +11,6 @@ use super::Obstacle;
 
 /// The per-tick quantities every row shares.
 pub struct RowContext<'a> {
-    /// Joint velocities.
-    pub qd: &'a Vec7,
-    /// M^-1.
-    pub mass_inv: &'a nscbf_model::Mat7,
-    /// M^-1 C qd (computed once per tick).
-    pub minv_c_qd: &'a Vec7,
     /// N^T as a column.
     pub n_t: &'a Vec7,
     /// The null-space spring's displacement as the controller applies it: Z dq, saturated (scalar, r = 1).
@@ -70,6 +64,27 @@ pub struct BarrierRow {
     pub obstacle_interior: bool,
 }
 
+/// What a row needs from the kinematics of rho_i held fixed on its link: the products of its Jacobian J_i.
+#[derive(Debug, Clone, Copy)]
+pub struct PointMotion {
+    /// J_i qd, the point's velocity.
+    pub velocity: Vector3<f64>,
+    /// J_i M^-1 C qd.
+    pub j_minv_c_qd: Vector3<f64>,
+    /// Jdot_i qd.
+    pub jdot_qd: Vector3<f64>,
+    /// M^-1 J_i^T n_i.
+    pub minv_jt_n: Vec7,
+}
+
+impl PointMotion {
+    /// The products formed from J_i itself (3 x 7), the definition; the safety layer forms the same ones
+    /// per body ([`super::capsule::BodyTerms`]), equal up to rounding.
+    pub fn from_jacobian(jac: &Mat3x7, jdot_qd: &Vector3<f64>, n: &Vector3<f64>, qd: &Vec7, mass_inv: &Mat7, minv_c_qd: &Vec7) -> Self {
+        Self { velocity: jac * qd, j_minv_c_qd: jac * minv_c_qd, jdot_qd: *jdot_qd, minv_jt_n: mass_inv * (jac.transpose() * n) }
+    }
+}
+
 /// sign(h) |h|^omega: the class-K term for any sign of h and any omega > 0, never NaN for finite h.
 pub fn class_k(h: f64, omega: f64) -> f64 {
     if h == 0.0 {
@@ -79,22 +94,20 @@ pub fn class_k(h: f64, omega: f64) -> f64 {
     }
 }
 
-/// Builds the row for one pair. `jac` is J_i, `jdot_qd` is Jdot_i qd of rho_i held on the link.
-#[allow(clippy::too_many_arguments)]
+/// Builds the row for one pair; `motion` holds the products of J_i, rho_i's Jacobian on the link.
 pub fn barrier_row(
     settings: &SafetySettings,
     ctx: &RowContext<'_>,
     seg: &WorldSegment,
     cp: &ClosestPoint,
-    jac: &Mat3x7,
-    jdot_qd: &Vector3<f64>,
+    motion: &PointMotion,
     capsule_radius: f64,
     obstacle: &Obstacle,
 ) -> BarrierRow {
     let a_br = settings.a_br;
     let d = cp.d;
     let n = cp.n;
-    let v_point = jac * ctx.qd;
+    let v_point = motion.velocity;
     // The obstacle's closest point is held on it like rho_i on the link: its velocity, and the rate of
     // its segment's direction (zero for a sphere, and for the paper's still obstacle).
     let (f, f_rate) = obstacle.axis();
@@ -114,12 +127,11 @@ pub fn barrier_row(
     let root_rate = a_br * d_dot / root_abs.max(settings.sqrt_floor);
 
     // (32): A_BF = -Delta^T J M^-1 = -d n^T J M^-1 (M^-1 symmetric).
-    let g = jac.transpose() * n;
-    let a_bf_col = -(ctx.mass_inv * g) * d;
+    let a_bf_col = -motion.minv_jt_n * d;
     // (33), relative form: with the obstacle's acceleration taken as zero (bounded by
     // obstacle_accel_bound when set), d (dh/dt + gamma phi(h)) >= 0.
     let tangential = (v_rel.norm_squared() - d_dot * d_dot).max(0.0);
-    let drift = d * n.dot(&(jdot_qd - jac * ctx.minv_c_qd));
+    let drift = d * n.dot(&(motion.jdot_qd - motion.j_minv_c_qd));
     let kappa = d * settings.gamma * class_k(h, settings.omega);
     // The closest points slide along the segments: d'' loses c^T M^-1 c over the sliding ones
     // (docs/safety.md "Time derivative").

@@ -2,9 +2,10 @@
 //! capsule obstacle), the distance d_i, the unit direction n_i, the Jacobian J_i of rho_i held fixed on
 //! the link and Jdot_i qd. Everything is written into caller-owned storage; nothing allocates.
 
-use nalgebra::Vector3;
-use nscbf_model::{Mat3x7, Mat6x7, RobotData, RobotModel, Vec7};
+use nalgebra::{Vector3, Vector6};
+use nscbf_model::{point_force, point_motion, Mat3x7, Mat6x7, Mat7, Mat7x6, RobotData, RobotModel, Vec7, NV};
 
+use super::barrier::PointMotion;
 use super::Obstacle;
 
 /// Below this centre distance (m) the direction (rho_i - rho_o)/d_i is numerically meaningless and the
@@ -211,4 +212,46 @@ pub fn point_kinematics(
 ) -> Vector3<f64> {
     model.point_jacobian(data, frame, rho, jac);
     model.point_jdot_qd(data, frame, rho)
+}
+
+/// The joint-space products every point of a body shares, formed once per tick: the body's motion for qd
+/// and for M^-1 C qd, and K_b = M^-1 [S_0 .. S_b]^T ([`RobotModel::body_motions`],
+/// [`RobotModel::body_inverse_inertia_jacobians`]). A pair's [`PointMotion`] then costs two cross
+/// products and one 7 x 6 product instead of its 3 x 7 Jacobian and three products with it (with 32
+/// obstacle points: 256 pairs on 8 capsules; docs/performance.md).
+#[derive(Debug, Clone)]
+pub struct BodyTerms {
+    velocity: [Vector6<f64>; NV],
+    minv_c_qd: [Vector6<f64>; NV],
+    minv_jt: [Mat7x6; NV],
+}
+
+impl Default for BodyTerms {
+    fn default() -> Self {
+        Self { velocity: [Vector6::zeros(); NV], minv_c_qd: [Vector6::zeros(); NV], minv_jt: [Mat7x6::zeros(); NV] }
+    }
+}
+
+impl BodyTerms {
+    /// The products at the state in `data` (after `model.update`), M^-1 and M^-1 C qd.
+    pub fn update(&mut self, model: &RobotModel, data: &RobotData, qd: &Vec7, mass_inv: &Mat7, minv_c_qd: &Vec7) {
+        self.velocity = model.body_motions(data, qd);
+        self.minv_c_qd = model.body_motions(data, minv_c_qd);
+        model.body_inverse_inertia_jacobians(data, mass_inv, &mut self.minv_jt);
+    }
+
+    /// The row's products for the world point `rho` held on `frame` and the direction `n`: those of
+    /// [`PointMotion::from_jacobian`] (zero on a frame that does not move).
+    pub fn point(&self, model: &RobotModel, data: &RobotData, frame: usize, rho: &Vector3<f64>, n: &Vector3<f64>) -> PointMotion {
+        let jdot_qd = model.point_jdot_qd(data, frame, rho);
+        match model.frame_body(frame).filter(|&b| b < NV) {
+            Some(b) => PointMotion {
+                velocity: point_motion(&self.velocity[b], rho),
+                j_minv_c_qd: point_motion(&self.minv_c_qd[b], rho),
+                jdot_qd,
+                minv_jt_n: self.minv_jt[b] * point_force(rho, n),
+            },
+            None => PointMotion { velocity: Vector3::zeros(), j_minv_c_qd: Vector3::zeros(), jdot_qd, minv_jt_n: Vec7::zeros() },
+        }
+    }
 }

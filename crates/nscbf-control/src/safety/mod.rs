@@ -17,7 +17,7 @@ mod telemetry;
 mod tests;
 
 use nalgebra::Vector3;
-use nscbf_model::{Mat3x7, Mat6x7, Mat7, RobotData, RobotModel, Vec7};
+use nscbf_model::{Mat6x7, Mat7, RobotData, RobotModel, Vec7};
 
 use crate::error::ControlError;
 
@@ -29,7 +29,7 @@ pub use telemetry::{Fallback, PerCapsule, SafetyTelemetry, MAX_CAPSULES, SAFETY_
 
 use barrier::{barrier_row, RowContext};
 use qp::row_norm;
-use capsule::{point_kinematics, ClosestPoint, WorldSegment};
+use capsule::{BodyTerms, ClosestPoint, WorldSegment};
 use tank::TankTick;
 
 /// An obstacle as the controller sees it: a sphere (a head, a hand) or a capsule (a forearm, a torso),
@@ -271,7 +271,7 @@ pub struct SafetyLayer {
     proposed: LayerState,
     /// lo, hi of the last tick's box.
     last_box: ([f64; 2], [f64; 2]),
-    jac: Mat3x7,
+    bodies: BodyTerms,
     frame_jac: Mat6x7,
     telemetry: SafetyTelemetry,
 }
@@ -313,7 +313,7 @@ impl SafetyLayer {
             state: LayerState::initial(settings),
             proposed: LayerState::initial(settings),
             last_box: ([0.0; 2], [0.0; 2]),
-            jac: Mat3x7::zeros(),
+            bodies: BodyTerms::default(),
             frame_jac: Mat6x7::zeros(),
             telemetry: SafetyTelemetry::default(),
         };
@@ -389,10 +389,8 @@ impl SafetyLayer {
     pub fn evaluate_barriers(&mut self, input: &BarrierInput<'_>) -> usize {
         self.rows.clear();
         let minv_c_qd = input.mass_inv * (input.data.coriolis * input.qd);
+        self.bodies.update(input.model, input.data, input.qd, input.mass_inv, &minv_c_qd);
         let ctx = RowContext {
-            qd: input.qd,
-            mass_inv: input.mass_inv,
-            minv_c_qd: &minv_c_qd,
             n_t: input.n_t,
             z_dq: input.z_dq,
             v_n: input.v_n,
@@ -415,8 +413,8 @@ impl SafetyLayer {
                 let (Some(seg), slot) = (self.segments.get(ci), ci * self.max_obstacles + oi) else { continue };
                 let prev = self.prev_n.get(slot).and_then(|p| p.as_ref());
                 let cp = ClosestPoint::to_obstacle(seg, ob, prev);
-                let jdot_qd = point_kinematics(input.model, input.data, cap.frame, &cp.rho, &mut self.jac);
-                let mut row = barrier_row(&self.settings, &ctx, seg, &cp, &self.jac, &jdot_qd, cap.radius, ob);
+                let motion = self.bodies.point(input.model, input.data, cap.frame, &cp.rho, &cp.n);
+                let mut row = barrier_row(&self.settings, &ctx, seg, &cp, &motion, cap.radius, ob);
                 row.capsule = ci;
                 row.obstacle = oi;
                 if let Some(p) = self.next_n.get_mut(slot) {

@@ -7,7 +7,7 @@ use nscbf_model::{Mat3x7, Mat7, RobotData, RobotModel, Vec7};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-use super::barrier::{barrier_row, class_k, RowContext};
+use super::barrier::{barrier_row, class_k, PointMotion, RowContext};
 use super::capsule::{ClosestPoint, WorldSegment};
 use super::qp::{QpRow, QpSolverSettings, TwoVarQp};
 use super::tank::TankTick;
@@ -349,12 +349,13 @@ fn synthetic_row(settings: &SafetySettings, d: f64, d_s_extra: f64, jac: Mat3x7,
     let mcq = Vec7::from_element(0.1);
     let n_t = Vec7::from_element(0.2);
     let u = Vec7::from_element(1.0);
-    let ctx = RowContext { qd: &qd, mass_inv: &minv, minv_c_qd: &mcq, n_t: &n_t, z_dq: 0.3, v_n: -0.2, u_nominal: &u };
+    let ctx = RowContext { n_t: &n_t, z_dq: 0.3, v_n: -0.2, u_nominal: &u };
     let seg = WorldSegment { a: Vector3::new(-0.1, 0.0, 0.0), e: Vector3::new(0.2, 0.0, 0.0), e_dot: Vector3::new(0.0, 0.1, 0.0) };
     let p = Vector3::new(0.0, d, 0.0);
     let cp = ClosestPoint::compute(&seg, &p, None);
     let ob = Obstacle::sphere(p, v_o, 0.1);
-    barrier_row(settings, &ctx, &seg, &cp, &jac, &Vector3::new(0.01, -0.02, 0.03), 0.05 + d_s_extra, &ob)
+    let motion = PointMotion::from_jacobian(&jac, &Vector3::new(0.01, -0.02, 0.03), &cp.n, &qd, &minv, &mcq);
+    barrier_row(settings, &ctx, &seg, &cp, &motion, 0.05 + d_s_extra, &ob)
 }
 
 #[test]
@@ -512,6 +513,36 @@ fn point_jacobian_of_the_closest_point_matches_finite_differences() {
     }
     println!("J_i, Jdot_i qd vs central differences: worst error {worst:.2e}");
     assert!(worst < 1e-7, "{worst}");
+}
+
+#[test]
+fn per_body_point_motion_equals_the_one_from_the_point_jacobian() {
+    // What the layer forms per body (BodyTerms) against the products of each closest point's own J_i.
+    let model = panda();
+    let mut rng = StdRng::seed_from_u64(12);
+    let mut data = RobotData::new(&model);
+    let (mut jac, mut bodies) = (Mat3x7::zeros(), super::capsule::BodyTerms::default());
+    let mut worst: f64 = 0.0;
+    for _ in 0..50 {
+        let (q, qd) = (random_q(&model, &mut rng), random_vec7(&mut rng, 1.0));
+        model.update(&mut data, &q, &qd);
+        let minv = data.mass.cholesky().map(|c| c.inverse()).unwrap_or_else(Mat7::zeros);
+        let mcq = minv * (data.coriolis * qd);
+        bodies.update(&model, &data, &qd, &minv, &mcq);
+        let p = Vector3::new(rng.random_range(-0.6..0.6), rng.random_range(-0.6..0.6), rng.random_range(0.0..1.2));
+        for cap in model.capsules() {
+            let seg = WorldSegment::compute(&model, &data, cap.frame, &cap.a, &cap.b, &qd, &mut nscbf_model::Mat6x7::zeros());
+            let cp = ClosestPoint::compute(&seg, &p, None);
+            let jdot_qd = super::capsule::point_kinematics(&model, &data, cap.frame, &cp.rho, &mut jac);
+            let want = PointMotion::from_jacobian(&jac, &jdot_qd, &cp.n, &qd, &minv, &mcq);
+            let got = bodies.point(&model, &data, cap.frame, &cp.rho, &cp.n);
+            let scale = 1.0 + want.minv_jt_n.amax() + want.velocity.amax() + want.j_minv_c_qd.amax();
+            let err = [(got.velocity - want.velocity).amax(), (got.j_minv_c_qd - want.j_minv_c_qd).amax(), (got.minv_jt_n - want.minv_jt_n).amax()];
+            assert_eq!(got.jdot_qd, want.jdot_qd);
+            worst = worst.max(err.iter().fold(0.0, |a: f64, &b| a.max(b)) / scale);
+        }
+    }
+    assert!(worst < 1e-13, "per-body products differ from J_i's by {worst} (relative)");
 }
 
 /// Rigid-body derivative M qdd = u - C qd (u: the gravity-compensated input of (21), no external force).
