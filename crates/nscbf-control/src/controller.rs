@@ -10,7 +10,7 @@ use crate::error::ControlError;
 use crate::impedance::{decoupling_torque, nullspace_torque, pose_error, task_feedforward_torque, task_torque, TaskSpace};
 use crate::limits::TorqueLimiter;
 use crate::nullspace::{null_space, NullSpace, NullSpaceTracker};
-use crate::q_desired::{solve_q_desired, QDesiredSolution};
+use crate::q_desired::{solve_q_desired, solve_q_desired_reusing, QDesiredEvaluation, QDesiredSolution};
 use crate::safety::{BarrierInput, SafetyInput, SafetyLayer};
 use crate::settings::{ControllerSettings, QDesiredSettings, Variant};
 use crate::telemetry::{NominalTelemetry, Telemetry};
@@ -94,6 +94,8 @@ pub struct Controller {
     solver_data: RobotData,
     tracker: NullSpaceTracker,
     q_d: Vec7,
+    /// The q_D solver's final evaluation (at `q_d` once a tick commits), the next solve's first iterate.
+    q_d_evaluation: Option<QDesiredEvaluation>,
     limiter: TorqueLimiter,
     safety: SafetyLayer,
     tau: Vec7,
@@ -120,6 +122,7 @@ impl Controller {
             solver_data: RobotData::new(&model),
             tracker: NullSpaceTracker::default(),
             q_d: q_mid,
+            q_d_evaluation: None,
             limiter,
             safety,
             tau: Vec7::zeros(),
@@ -150,6 +153,7 @@ impl Controller {
         }
         self.tracker.reset();
         self.q_d = *q;
+        self.q_d_evaluation = None;
         self.limiter.reset(&self.data.gravity);
         self.tau = *self.limiter.last();
         self.safety.reset();
@@ -175,7 +179,7 @@ impl Controller {
         let v_n = ns.velocity(qd);
 
         let target = input.reference.pose();
-        let sol = solve_q_desired(&self.model, &mut self.solver_data, &target, &self.q_d, settings.q_desired());
+        let sol = solve_q_desired_reusing(&self.model, &mut self.solver_data, &target, &self.q_d, settings.q_desired(), &mut self.q_d_evaluation);
         let dq = sol.q - q;
         let z_dq = ns.z.dot(&dq);
         // The spring acts on the saturated displacement (nullspace_velocity_limit); so does the QP's dk_n.

@@ -14,7 +14,7 @@
 //! and the spring acts only along Z anyway; q_D outside the limits is counted in the telemetry instead.
 
 use nalgebra::{Isometry3, Matrix6, Vector6};
-use nscbf_model::{RobotData, RobotModel, Vec7};
+use nscbf_model::{Mat6x7, RobotData, RobotModel, Vec7};
 
 use crate::impedance::pose_error;
 use crate::nullspace::{minors_null_vector, minors_null_vector_near, RANK_EPS};
@@ -46,6 +46,18 @@ pub struct QDesiredSolution {
     pub converged: bool,
 }
 
+/// What the solver evaluated at its last iterate: the tip pose, the Jacobian and the minors vector at `q`.
+/// The controller starts each tick's solve from the last tick's solution, i.e. at this very iterate, so
+/// keeping it saves the first iteration's kinematics and its seven 6x6 minors (10 % of a tick;
+/// docs/performance.md).
+#[derive(Debug, Clone, Copy)]
+pub struct QDesiredEvaluation {
+    q: Vec7,
+    tip_pose: Isometry3<f64>,
+    jacobian: Mat6x7,
+    minors: Vec7,
+}
+
 /// Solves (16) for the target pose starting from `q_init`. Uses `data` as scratch (its kinematics are
 /// overwritten); allocates nothing.
 pub fn solve_q_desired(
@@ -55,6 +67,20 @@ pub fn solve_q_desired(
     q_init: &Vec7,
     settings: &QDesiredSettings,
 ) -> QDesiredSolution {
+    solve_q_desired_reusing(model, data, target, q_init, settings, &mut None)
+}
+
+/// [`solve_q_desired`] with the last solve's final evaluation in `last`: used for the first iterate when
+/// it was made at `q_init` (the minors computed there from the previous iterate's hint, equal to the
+/// seven minors up to rounding); replaced by this solve's final one (None if the iteration broke down).
+pub fn solve_q_desired_reusing(
+    model: &RobotModel,
+    data: &mut RobotData,
+    target: &Isometry3<f64>,
+    q_init: &Vec7,
+    settings: &QDesiredSettings,
+    last: &mut Option<QDesiredEvaluation>,
+) -> QDesiredSolution {
     let q_mid = model.q_mid();
     let mut q = *q_init;
     let mut iterations = 0;
@@ -62,14 +88,21 @@ pub fn solve_q_desired(
     let mut hint: Option<Vec7> = None;
     let mut slope: Option<f64> = None;
     let mut last_step = f64::INFINITY;
+    let mut reusable = last.take().filter(|l| l.q == *q_init);
     loop {
-        model.update_kinematics(data, &q);
-        let e = pose_error(target, &data.tip_pose);
-        let j = data.jacobian;
-        let c = match &hint {
-            Some(h) => minors_null_vector_near(&j, h),
-            None => minors_null_vector(&j),
+        let here = match reusable.take() {
+            Some(l) => l,
+            None => {
+                model.update_kinematics(data, &q);
+                let minors = match &hint {
+                    Some(h) => minors_null_vector_near(&data.jacobian, h),
+                    None => minors_null_vector(&data.jacobian),
+                };
+                QDesiredEvaluation { q, tip_pose: data.tip_pose, jacobian: data.jacobian, minors }
+            }
         };
+        let e = pose_error(target, &here.tip_pose);
+        let (j, c) = (here.jacobian, here.minors);
         let manipulability = c.norm();
         let z = c / manipulability;
         let phi = if manipulability >= RANK_EPS { z.dot(&(q - q_mid)) } else { 0.0 };
@@ -80,6 +113,7 @@ pub fn solve_q_desired(
             return broken_down(model, data, target, q_init, iterations);
         }
         if converged || iterations >= settings.max_iterations {
+            *last = Some(here);
             return QDesiredSolution { q, residual, stationarity: phi.abs(), iterations, converged };
         }
         let Some(mut dq) = min_norm_step(&j, &e) else {
@@ -208,6 +242,7 @@ mod tests {
         let settings = QDesiredSettings::default();
         let mut q_d = solve_q_desired(&model, &mut data, &start, &q0, &cold()).q;
         let mut iterations = Vec::new();
+        let (mut last, mut q_reused) = (None, q_d);
         // A 0.2 m circle in 4 s with a turning wrist, solved at 1 kHz with the default 10 iterations.
         for k in 0..4000 {
             let t = k as f64 * 1e-3;
@@ -218,8 +253,14 @@ mod tests {
             );
             let sol = solve_q_desired(&model, &mut data, &target, &q_d, &settings);
             assert!(sol.converged, "t = {t}: {sol:?}");
+            // The controller's chain, each solve starting from the last one's final evaluation: the same
+            // q_D to within the tolerance (the reused minors differ from the seven by rounding).
+            let reused = solve_q_desired_reusing(&model, &mut data, &target, &q_reused, &settings, &mut last);
+            assert!(reused.converged && last.is_some(), "t = {t}: {reused:?}");
+            assert!((reused.q - sol.q).amax() < 10.0 * settings.tolerance, "t = {t}: {reused:?} vs {sol:?}");
             iterations.push(sol.iterations);
             q_d = sol.q;
+            q_reused = reused.q;
         }
         let mean = iterations.iter().sum::<usize>() as f64 / iterations.len() as f64;
         let max = iterations.iter().copied().max().unwrap_or(0);
