@@ -485,6 +485,21 @@ def test_the_size_breakdown_counts_every_message_and_index_entry(episode):
         assert 0 < packed[t] and INDEX_ENTRY * count[t] < index[t] <= (INDEX_ENTRY + 15) * count[t], t
 
 
+def test_the_size_accounting_places_every_byte_of_the_file_once(episode):
+    """recording_size's accounting: the once-per-file parts and the per-episode-time parts sum to the file's
+    size, every message index and message header is on the per-time side, the /models chunk on the once side."""
+    from nscbf.recording_size import INDEX_HEADER, INDEX_ENTRY, accounting, breakdown
+    path, _, _, _ = episode
+    once, per_time = accounting(path)
+    assert sum(once.values()) + sum(per_time.values()) == path.stat().st_size
+    count, _, packed, index = breakdown(path)
+    assert per_time["message indexes"] == sum(index.values()) - index.get("/models", 0)
+    assert per_time["message record headers"] > 0 and per_time["chunk framing"] > 0
+    for t in packed:
+        if t != "/models":
+            assert per_time[f"{t} messages"] == packed[t], t
+
+
 def test_the_surface_distance_is_derived_bit_for_bit(episode):
     """/truth stores centre and the two radii, not the surface distance: the reader derives it, equal to the
     truth's own (centre - part_radius) - link_radius in every bit."""

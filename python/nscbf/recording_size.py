@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import struct
 import sys
 import tempfile
 import time
@@ -110,13 +111,111 @@ def levels_report(path: Path, ticks: int, duration_s: float) -> str:
     return "\n".join(lines)
 
 
+#: MCAP record opcodes (the spec's), as far as the accounting below names them.
+OPCODES = {1: "header", 2: "footer", 3: "schema", 4: "channel", 5: "message", 6: "chunk", 7: "message index",
+           8: "chunk index", 9: "attachment", 10: "attachment index", 11: "statistics", 12: "metadata",
+           13: "metadata index", 14: "summary offset", 15: "data end"}
+#: Bytes of a record's opcode and length, and of a message record's header (channel id, sequence, log and
+#: publish time) before its data.
+RECORD_PREFIX, MESSAGE_HEADER = 1 + 8, 2 + 4 + 8 + 8
+#: Bytes of a chunk record before its compressed records, beside its compression name (the prefix, start
+#: and end time, uncompressed size and CRC, the name's length, the records' length).
+CHUNK_HEADER = RECORD_PREFIX + 8 + 8 + 8 + 4 + 4 + 8
+
+
+def _top_level(data: bytes):
+    """(opcode, record bytes incl. prefix, body) of every top-level record after the magic."""
+    off = 8
+    while off + RECORD_PREFIX <= len(data):
+        op, length = data[off], struct.unpack_from("<Q", data, off + 1)[0]
+        yield op, data[off:off + RECORD_PREFIX + length], data[off + RECORD_PREFIX:off + RECORD_PREFIX + length]
+        off += RECORD_PREFIX + length
+
+
+def _chunk_records(body: bytes) -> tuple[int, list[tuple[int, bytes]]]:
+    """A chunk record's header bytes and its decompressed records as (opcode, record bytes)."""
+    usize = struct.unpack_from("<Q", body, 16)[0]
+    name_len = struct.unpack_from("<I", body, 28)[0]
+    compression = body[32:32 + name_len].decode()
+    data_len = struct.unpack_from("<Q", body, 32 + name_len)[0]
+    data = body[40 + name_len:40 + name_len + data_len]
+    if compression:
+        data = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
+    return CHUNK_HEADER + name_len, [(op, rec) for op, rec, _ in _top_level(b"\0" * 8 + data)]
+
+
+def accounting(path: Path) -> tuple[Counter, Counter]:
+    """Every byte of the file, once: (once per file, per episode time), each a Counter of parts that sums
+    to the file's size. Once: the magic, header, footer, metadata, attachments and their indexes,
+    the summary's schema and channel records, statistics, summary offsets, data end, the schema and
+    channel records inside the chunks (a channel's first use; compressed alone), /models (compressed
+    alone, with its message index) and the framing, index and mixing of the chunk that holds it. Per
+    episode time: the other chunks' framing, their compressed content split into the channels'
+    messages compressed alone per chunk (as `breakdown`), the message record headers (channel id,
+    sequence, log and publish time; compressed alone) and what compressing all of it together gains or
+    loses against the parts ("mixing", negative when the chunk compresses better than its parts); and
+    the message and chunk indexes."""
+    once, per_time = Counter(), Counter()
+    compressor = zstandard.ZstdCompressor(level=ZSTD_LEVEL)
+    data = path.read_bytes()
+    once["magic"] += 2 * 8
+    topics: dict[int, str] = {}
+    models_channel = None
+    once_chunk_offsets: set[int] = set()
+    offset = 8
+    for op, record, body in _top_level(data):
+        name = OPCODES.get(op, f"opcode {op}")
+        if op == 6:
+            header, inner = _chunk_records(body)
+            for iop, rec in inner:
+                if iop == 4:
+                    cid, tlen = struct.unpack_from("<H", rec, RECORD_PREFIX)[0], struct.unpack_from("<I", rec, RECORD_PREFIX + 4)[0]
+                    topics[cid] = rec[RECORD_PREFIX + 8:RECORD_PREFIX + 8 + tlen].decode()
+                    if topics[cid] == ONCE:
+                        models_channel = cid
+            channels = {struct.unpack_from("<H", rec, RECORD_PREFIX)[0] for iop, rec in inner if iop == 5}
+            # The chunk holding /models: its framing and mixing count once, its other messages per time.
+            carrier = once if models_channel in channels else per_time
+            if carrier is once:
+                once_chunk_offsets.add(offset)
+            carrier["chunk framing"] += header
+            messages: dict[str, bytearray] = {}
+            headers, definitions = bytearray(), bytearray()
+            for iop, rec in inner:
+                if iop == 5:
+                    cid = struct.unpack_from("<H", rec, RECORD_PREFIX)[0]
+                    messages.setdefault(topics.get(cid, str(cid)), bytearray()).extend(
+                        rec[RECORD_PREFIX + MESSAGE_HEADER:])
+                    headers.extend(rec[:RECORD_PREFIX + MESSAGE_HEADER])
+                else:
+                    definitions.extend(rec)
+            parts = {f"{t} messages": len(compressor.compress(bytes(b))) for t, b in messages.items()}
+            parts["message record headers"] = len(compressor.compress(bytes(headers)))
+            if definitions:
+                parts["schema and channel records in chunks"] = len(compressor.compress(bytes(definitions)))
+            for k, v in parts.items():
+                (once if k in (f"{ONCE} messages", "schema and channel records in chunks") else per_time)[k] += v
+            carrier["mixing"] += len(record) - header - sum(parts.values())
+        elif op == 7:
+            cid = struct.unpack_from("<H", body, 0)[0]
+            (once if cid == models_channel else per_time)["message indexes"] += len(record)
+        elif op == 8:
+            chunk_offset = struct.unpack_from("<Q", body, 16)[0]
+            (once if chunk_offset in once_chunk_offsets else per_time)["chunk indexes"] += len(record)
+        else:
+            once[f"{name} records" if op in (3, 4) else name] += len(record)
+        offset += len(record)
+    return once, per_time
+
+
 def report(path: Path, name: str, ticks: int, duration_s: float) -> str:
     size = path.stat().st_size
     count, raw, packed, index = breakdown(path)
+    once, per_time = accounting(path)
     minutes = duration_s / 60
-    rate = (size - packed[ONCE]) / 1e6 / minutes
+    rate = sum(per_time.values()) / 1e6 / minutes
     lines = [f"{name}: {ticks} ticks = {duration_s:g} s simulated, file {size / 1e6:.2f} MB = "
-             f"{packed[ONCE] / 1e6:.2f} MB once ({ONCE}, compressed) + {rate:.1f} MB per simulated minute "
+             f"{sum(once.values()) / 1e6:.2f} MB once per file + {rate:.2f} MB per simulated minute "
              f"({rate / 60:.3f} MB/s)",
              "MB per simulated minute (the once-per-file /models counted over this episode):",
              f"{'topic':<15} {'messages':>9} {'uncompressed':>13} {'compressed':>11} {'index':>7}"]
@@ -125,7 +224,14 @@ def report(path: Path, name: str, ticks: int, duration_s: float) -> str:
                      f"{packed[topic] / 1e6 / minutes:>11.2f} {index[topic] / 1e6 / minutes:>7.2f}")
     lines.append(f"{'all':<15} {sum(count.values()):>9} {sum(raw.values()) / 1e6 / minutes:>13.2f} "
                  f"{sum(packed.values()) / 1e6 / minutes:>11.2f} {sum(index.values()) / 1e6 / minutes:>7.2f}")
-    return "\n".join(lines)
+    lines.append("every byte of the file: per simulated minute (MB; sums to the rate above)")
+    lines += [f"  {k:<40} {v / 1e6 / minutes:7.3f}" for k, v in sorted(per_time.items(), key=lambda kv: -kv[1])]
+    lines.append("once per file (MB; with the above over the episode, sums to the file)")
+    lines += [f"  {k:<40} {v / 1e6:7.3f}" for k, v in sorted(once.items(), key=lambda kv: -kv[1]) if v >= 500]
+    small = sum(v for v in once.values() if v < 500)
+    rest = f"the rest ({sum(v < 500 for v in once.values())} parts, each < 500 bytes)"
+    lines.append(f"  {rest:<40} {small / 1e6:7.3f}" if small else "")
+    return "\n".join(line for line in lines if line)
 
 
 def write_doc(doc: Path, text: str) -> None:
