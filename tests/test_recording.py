@@ -500,6 +500,35 @@ def test_the_size_accounting_places_every_byte_of_the_file_once(episode):
             assert per_time[f"{t} messages"] == packed[t], t
 
 
+def test_a_chunk_holds_each_channel_as_one_run_and_indexed_readers_get_time_order(episode):
+    """The recorder groups a chunk's messages by channel (zstd packs a channel's run better than the ticks'
+    interleaving): in every chunk each channel is one contiguous run in time order; the indexed reader
+    (message indexes) still yields every message in log-time order."""
+    import struct
+    from mcap.reader import make_reader
+    from nscbf.recording_size import RECORD_PREFIX, chunk_records, top_level_records
+    path, _, _, _ = episode
+    mixed = 0
+    for op, _, body in top_level_records(path.read_bytes()):
+        if op != 6:
+            continue
+        runs: list[int] = []
+        times: dict[int, list[int]] = {}
+        for iop, rec in chunk_records(body)[1]:
+            if iop == 5:
+                cid, _, log_time = struct.unpack_from("<HIQ", rec, RECORD_PREFIX)
+                if not runs or runs[-1] != cid:
+                    runs.append(cid)
+                times.setdefault(cid, []).append(log_time)
+        assert len(runs) == len(set(runs)), f"a channel in several runs: {runs}"
+        assert all(t == sorted(t) for t in times.values())
+        mixed += len(runs) > 1
+    assert mixed > 0, "no chunk with several channels: the test shows nothing"
+    with open(path, "rb") as f:
+        log_times = [m.log_time for _, _, m in make_reader(f).iter_messages(log_time_order=True)]
+    assert log_times == sorted(log_times) and len(log_times) == sum(len(m) for m in read_all(path).values())
+
+
 def test_the_surface_distance_is_derived_bit_for_bit(episode):
     """/truth stores centre and the two radii, not the surface distance: the reader derives it, equal to the
     truth's own (centre - part_radius) - link_radius in every bit."""

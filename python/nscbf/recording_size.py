@@ -123,7 +123,7 @@ RECORD_PREFIX, MESSAGE_HEADER = 1 + 8, 2 + 4 + 8 + 8
 CHUNK_HEADER = RECORD_PREFIX + 8 + 8 + 8 + 4 + 4 + 8
 
 
-def _top_level(data: bytes):
+def top_level_records(data: bytes):
     """(opcode, record bytes incl. prefix, body) of every top-level record after the magic."""
     off = 8
     while off + RECORD_PREFIX <= len(data):
@@ -132,7 +132,7 @@ def _top_level(data: bytes):
         off += RECORD_PREFIX + length
 
 
-def _chunk_records(body: bytes) -> tuple[int, list[tuple[int, bytes]]]:
+def chunk_records(body: bytes) -> tuple[int, list[tuple[int, bytes]]]:
     """A chunk record's header bytes and its decompressed records as (opcode, record bytes)."""
     usize = struct.unpack_from("<Q", body, 16)[0]
     name_len = struct.unpack_from("<I", body, 28)[0]
@@ -141,7 +141,7 @@ def _chunk_records(body: bytes) -> tuple[int, list[tuple[int, bytes]]]:
     data = body[40 + name_len:40 + name_len + data_len]
     if compression:
         data = zstandard.ZstdDecompressor().decompress(data, max_output_size=usize)
-    return CHUNK_HEADER + name_len, [(op, rec) for op, rec, _ in _top_level(b"\0" * 8 + data)]
+    return CHUNK_HEADER + name_len, [(op, rec) for op, rec, _ in top_level_records(b"\0" * 8 + data)]
 
 
 def accounting(path: Path) -> tuple[Counter, Counter]:
@@ -163,10 +163,10 @@ def accounting(path: Path) -> tuple[Counter, Counter]:
     models_channel = None
     once_chunk_offsets: set[int] = set()
     offset = 8
-    for op, record, body in _top_level(data):
+    for op, record, body in top_level_records(data):
         name = OPCODES.get(op, f"opcode {op}")
         if op == 6:
-            header, inner = _chunk_records(body)
+            header, inner = chunk_records(body)
             for iop, rec in inner:
                 if iop == 4:
                     cid, tlen = struct.unpack_from("<H", rec, RECORD_PREFIX)[0], struct.unpack_from("<I", rec, RECORD_PREFIX + 4)[0]

@@ -13,6 +13,12 @@
 //! and each is written whole to the file as soon as it is complete (nothing is held in a buffer of the
 //! process), so a linear-scan reader recovers every message but those of the chunk being filled.
 //!
+//! Inside a chunk the messages are grouped by channel (each channel's in time order): the recorder keeps
+//! the open chunk's messages, encoded, per channel and hands them to the MCAP writer channel by channel
+//! when the chunk closes. zstd compresses a channel's run of alike messages better than the ticks'
+//! interleaving of unlike ones (docs/recording.md, Size); MCAP allows any order within a chunk, and the
+//! per-channel message indexes give readers the time order. The live view gets every message at once.
+//!
 //! ```no_run
 //! use nscbf_record::{LogLevel, Metadata, Recorder};
 //! let mut metadata = Metadata::new();
@@ -46,7 +52,7 @@ use foxglove::messages::{
 };
 use foxglove::{
     Channel, Context, Encode, McapAttachment, McapCompression, McapWriteOptions, McapWriterHandle,
-    RawChannel, Schema,
+    PartialMetadata, RawChannel, Schema,
 };
 use nalgebra::Isometry3;
 use serde::Serialize;
@@ -169,13 +175,83 @@ pub struct FramePose<'a> {
 
 type Writer = McapWriterHandle<SharedFile>;
 
+/// Appends `msg` to the pending messages of `topic`; the error names the topic.
+fn enqueue<T: Encode>(
+    pending: &mut [Pending],
+    pending_of: &HashMap<String, usize>,
+    topic: &str,
+    ns: u64,
+    msg: &T,
+) -> Result<(), String> {
+    match pending_of.get(topic).and_then(|&i| pending.get_mut(i)) {
+        Some(p) => p.push(ns, msg).map_err(|e| format!("{topic}: {e}")),
+        None => Err(format!("{topic}: not a channel of this recording")),
+    }
+}
+
+/// One channel's messages of the open chunk, encoded, not yet given to the MCAP writer.
+struct Pending {
+    /// The channel in the file's context (the MCAP writer's only).
+    file: Arc<RawChannel>,
+    /// The messages' bytes, one after the other; kept (cleared, not freed) from chunk to chunk.
+    bytes: Vec<u8>,
+    /// Per message: its log time (ns) and where its bytes end in `bytes`.
+    messages: Vec<(u64, usize)>,
+}
+
+impl Pending {
+    fn new(file: Arc<RawChannel>) -> Self {
+        Self {
+            file,
+            bytes: Vec::new(),
+            messages: Vec::new(),
+        }
+    }
+
+    /// Appends `msg`, encoded; nothing on failure.
+    fn push<T: Encode>(&mut self, ns: u64, msg: &T) -> Result<(), String> {
+        let start = self.bytes.len();
+        if let Err(e) = msg.encode(&mut self.bytes) {
+            self.bytes.truncate(start);
+            return Err(e.to_string());
+        }
+        self.messages.push((ns, self.bytes.len()));
+        Ok(())
+    }
+
+    fn push_bytes(&mut self, ns: u64, data: &[u8]) {
+        self.bytes.extend_from_slice(data);
+        self.messages.push((ns, self.bytes.len()));
+    }
+
+    /// Gives every message to the MCAP writer, in time order, and empties the buffers.
+    fn write_out(&mut self) {
+        let mut start = 0;
+        for &(ns, end) in &self.messages {
+            if let Some(data) = self.bytes.get(start..end) {
+                self.file.log_with_meta(data, PartialMetadata::with_log_time(ns));
+            }
+            start = end;
+        }
+        self.bytes.clear();
+        self.messages.clear();
+    }
+}
 /// An open recording. Finish it with [`Recorder::finish`] to see any error; dropping it finishes too.
 pub struct Recorder {
     path: PathBuf,
-    // Order matters for Drop: the writer is finished (explicitly) before the context goes.
+    // Order matters for Drop: the writer is finished (explicitly) before the contexts go.
     writer: Option<Writer>,
     file: SharedFile,
+    /// The channels as the live view sees them (every message at once); `tf`, `scene`, `log` and the
+    /// typed and JSON channels belong to it.
     context: Arc<Context>,
+    /// The MCAP writer's context: one raw channel per topic, fed chunk by chunk from `pending`.
+    file_context: Arc<Context>,
+    /// The open chunk's messages per channel, in the order the channels were declared.
+    pending: Vec<Pending>,
+    /// Topic -> its index in `pending`.
+    pending_of: HashMap<String, usize>,
     tf: Channel<FrameTransforms>,
     scene: Channel<SceneUpdate>,
     log: Channel<Log>,
@@ -183,6 +259,8 @@ pub struct Recorder {
     /// Every topic declared so far (built-in, typed and JSON).
     topics: HashSet<String>,
     flush_period_ns: u64,
+    /// RecordOptions::chunk_size: the open chunk is closed once its messages reach this many bytes.
+    chunk_size: u64,
     next_flush_ns: u64,
     // Messages reused from call to call so that a steady-state tick allocates (almost) nothing.
     tf_msg: FrameTransforms,
@@ -255,7 +333,8 @@ impl Recorder {
             .compression_threads(0)
             .profile("nscbf");
         let context = Context::new();
-        let writer = context
+        let file_context = Context::new();
+        let writer = file_context
             .mcap_writer_with_options(write_options)
             .create(file.clone())
             .map_err(|e| RecordError::Write {
@@ -270,12 +349,16 @@ impl Recorder {
             writer: Some(writer),
             file,
             context,
+            file_context,
+            pending: Vec::new(),
+            pending_of: HashMap::new(),
             tf,
             scene,
             log,
             json: HashMap::new(),
-            topics: [TF_TOPIC, SCENE_TOPIC, LOG_TOPIC].map(String::from).into(),
+            topics: HashSet::new(),
             flush_period_ns: seconds_to_nanos(options.flush_period_s).unwrap_or(u64::MAX).max(1),
+            chunk_size: options.chunk_size,
             next_flush_ns: 0,
             tf_msg: FrameTransforms::default(),
             scene_msg: SceneMessage::new(options.h_green),
@@ -285,6 +368,9 @@ impl Recorder {
             #[cfg(feature = "live")]
             live: None,
         };
+        rec.declare::<FrameTransforms>(TF_TOPIC)?;
+        rec.declare::<SceneUpdate>(SCENE_TOPIC)?;
+        rec.declare::<Log>(LOG_TOPIC)?;
         for (name, map) in metadata {
             rec.write_metadata(name, map)?;
         }
@@ -303,6 +389,7 @@ impl Recorder {
         name: &str,
         map: &BTreeMap<String, String>,
     ) -> Result<(), RecordError> {
+        self.write_pending();
         let writer = self.writer()?;
         let r = writer.write_metadata(name, map.clone());
         r.map_err(|e| self.write_error(e.to_string()))?;
@@ -368,7 +455,8 @@ impl Recorder {
         self.tf_msg.transforms.truncate(n);
         self.before_write(ns)?;
         self.tf.log_with_time(&self.tf_msg, ns);
-        self.check()
+        let r = enqueue(&mut self.pending, &self.pending_of, TF_TOPIC, ns, &self.tf_msg);
+        r.map_err(|e| self.write_error(e))
     }
 
     /// Writes one `/scene` message: `state`, stamped `t` (s).
@@ -380,7 +468,8 @@ impl Recorder {
         self.scene_msg.update(timestamp(ns), state);
         self.before_write(ns)?;
         self.scene.log_with_time(&self.scene_msg.update, ns);
-        self.check()
+        let r = enqueue(&mut self.pending, &self.pending_of, SCENE_TOPIC, ns, &self.scene_msg.update);
+        r.map_err(|e| self.write_error(e))
     }
 
     /// Writes the static scene once, on its own topic `/models` (so that it stays the latest message of
@@ -428,7 +517,8 @@ impl Recorder {
         m.message.push_str(message);
         self.before_write(ns)?;
         self.log.log_with_time(&self.log_msg, ns);
-        self.check()
+        let r = enqueue(&mut self.pending, &self.pending_of, LOG_TOPIC, ns, &self.log_msg);
+        r.map_err(|e| self.write_error(e))
     }
 
     /// Declares a JSON channel on `topic` whose messages follow `json_schema` (a JSON Schema document,
@@ -440,20 +530,10 @@ impl Recorder {
         json_schema: &str,
     ) -> Result<(), RecordError> {
         self.writer()?;
-        self.claim_topic(topic)?;
         serde_json::from_str::<serde::de::IgnoredAny>(json_schema)
             .map_err(|source| self.json_error(topic, "schema", source))?;
-        let channel = self
-            .context
-            .channel_builder(topic)
-            .message_encoding("json")
-            .schema(Schema::new(
-                schema_name,
-                "jsonschema",
-                json_schema.as_bytes().to_vec(),
-            ))
-            .build_raw()
-            .map_err(|e| self.write_error(format!("{topic}: {e}")))?;
+        let schema = Schema::new(schema_name, "jsonschema", json_schema.as_bytes().to_vec());
+        let channel = self.declare_raw(topic, "json", Some(schema))?;
         self.json.insert(topic.to_string(), channel);
         Ok(())
     }
@@ -491,8 +571,9 @@ impl Recorder {
                 topic: topic.to_string(),
             });
         };
-        channel.log_with_meta(bytes, foxglove::PartialMetadata::with_log_time(ns));
-        self.check()
+        channel.log_with_meta(bytes, PartialMetadata::with_log_time(ns));
+        self.pending_mut(topic)?.push_bytes(ns, bytes);
+        Ok(())
     }
 
     /// Serves every channel of this recording, as it is written, on a Foxglove WebSocket server at
@@ -530,8 +611,67 @@ impl Recorder {
     /// a `foxglove::messages` one) on `topic`; once per topic.
     pub fn add_channel<T: Encode>(&mut self, topic: &str) -> Result<Channel<T>, RecordError> {
         self.writer()?;
-        self.claim_topic(topic)?;
+        self.declare::<T>(topic)
+    }
+
+    /// Claims `topic` and declares it in both contexts: the typed channel (live view) and its raw twin
+    /// in the file's context, with the same schema.
+    fn declare<T: Encode>(&mut self, topic: &str) -> Result<Channel<T>, RecordError> {
+        let schema = T::get_schema();
+        self.declare_file_channel(topic, T::get_message_encoding(), schema)?;
         Ok(self.context.channel_builder(topic).build::<T>())
+    }
+
+    /// Claims `topic` and declares a raw channel of it in both contexts; returns the live one.
+    fn declare_raw(
+        &mut self,
+        topic: &str,
+        encoding: &str,
+        schema: Option<Schema>,
+    ) -> Result<Arc<RawChannel>, RecordError> {
+        self.declare_file_channel(topic, encoding.to_string(), schema.clone())?;
+        self.context
+            .channel_builder(topic)
+            .message_encoding(encoding)
+            .schema(schema)
+            .build_raw()
+            .map_err(|e| self.write_error(format!("{topic}: {e}")))
+    }
+
+    fn declare_file_channel(
+        &mut self,
+        topic: &str,
+        encoding: String,
+        schema: Option<Schema>,
+    ) -> Result<(), RecordError> {
+        self.claim_topic(topic)?;
+        let file = self
+            .file_context
+            .channel_builder(topic)
+            .message_encoding(encoding)
+            .schema(schema)
+            .build_raw()
+            .map_err(|e| self.write_error(format!("{topic}: {e}")))?;
+        self.pending_of.insert(topic.to_string(), self.pending.len());
+        self.pending.push(Pending::new(file));
+        Ok(())
+    }
+
+    fn pending_mut(&mut self, topic: &str) -> Result<&mut Pending, RecordError> {
+        match self.pending_of.get(topic).and_then(|&i| self.pending.get_mut(i)) {
+            Some(p) => Ok(p),
+            None => Err(RecordError::UnknownTopic {
+                path: self.path.clone(),
+                topic: topic.to_string(),
+            }),
+        }
+    }
+
+    /// Gives the open chunk's messages to the MCAP writer, channel by channel.
+    fn write_pending(&mut self) {
+        for p in &mut self.pending {
+            p.write_out();
+        }
     }
 
     /// Writes `msg` on a channel from [`Recorder::add_channel`] at `t` (s), the log and publish time.
@@ -544,7 +684,8 @@ impl Recorder {
         let ns = self.nanos(channel.topic(), t)?;
         self.before_write(ns)?;
         channel.log_with_time(msg, ns);
-        self.check()
+        let r = enqueue(&mut self.pending, &self.pending_of, channel.topic(), ns, msg);
+        r.map_err(|e| self.write_error(e))
     }
 
     /// Stores a file in the recording (an MCAP attachment, e.g. the URDF or the scenario), stamped `t`.
@@ -556,6 +697,7 @@ impl Recorder {
         data: &[u8],
     ) -> Result<(), RecordError> {
         let ns = self.nanos("attachment", t)?;
+        self.write_pending();
         let writer = self.writer()?;
         let r = writer.attach(&McapAttachment {
             log_time: ns,
@@ -578,8 +720,8 @@ impl Recorder {
         Ok(())
     }
 
-    /// Before a message at `ns`: once the open chunk spans the flush period of simulated time, close it
-    /// and write it out, so that a kill loses at most that much.
+    /// Before a message at `ns`: once the open chunk spans the flush period of simulated time, or its
+    /// messages reach the chunk size, close it and write it out, so that a kill loses at most that much.
     fn before_write(&mut self, ns: u64) -> Result<(), RecordError> {
         self.writer()?;
         if ns >= self.next_flush_ns {
@@ -587,6 +729,8 @@ impl Recorder {
                 self.flush()?;
             }
             self.next_flush_ns = ns.saturating_add(self.flush_period_ns);
+        } else if self.pending.iter().map(|p| p.bytes.len() as u64).sum::<u64>() >= self.chunk_size {
+            self.flush()?;
         }
         Ok(())
     }
@@ -594,6 +738,8 @@ impl Recorder {
     /// Closes the current chunk and flushes it to the file: everything written so far survives a kill.
     /// Costs some compression ratio if called very often.
     pub fn flush(&mut self) -> Result<(), RecordError> {
+        self.writer()?;
+        self.write_pending();
         let writer = self.writer()?;
         let r = writer.flush();
         r.map_err(|e| self.writer_error(&e))?;
@@ -609,6 +755,9 @@ impl Recorder {
         #[cfg(feature = "live")]
         if let Some(server) = self.live.take() {
             server.stop().wait_blocking();
+        }
+        if self.writer.is_some() {
+            self.write_pending();
         }
         let Some(writer) = self.writer.take() else {
             return Ok(());
