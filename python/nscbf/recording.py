@@ -528,6 +528,11 @@ def aligned_series(rec: Recording, names: Iterable[str], *, missing_ok: bool = F
     return _pick(sources, topics, _common_ticks(lt for lt, _ in topics.values()))
 
 
+#: Messages of one topic after which SeriesStream counts a topic not seen yet as absent: far more than a
+#: file chunk holds per topic (100 ms: 100 messages of a 1 kHz channel).
+PRESENCE_HORIZON = 10_000
+
+
 class SeriesStream:
     """The named SERIES of a recording chunk by chunk, in one linear pass that holds only the messages of
     the chunk being put together: aligned_series(read_recording(path), names) without the whole file in
@@ -543,8 +548,10 @@ class SeriesStream:
     that metrics fed chunk by chunk add up in the runner's order: bit for bit its metrics file.
     `info` fills as the scan goes: its metadata before the first chunk (nscbf writes them before any
     message), complete and problem at the end. Which series the recording has (`names`) is settled at the
-    first chunk: a topic with no message by then counts as absent (every nscbf channel of the series writes
-    at tick 0). Messages of a topic must come in log-time order (a recorder writes them so); one that comes
+    first chunk once every topic of the series has come (the recorder groups a file chunk's messages by
+    channel, so a topic's tick 0 can come after 100 ms of the other topics'); in a recording that lacks one,
+    once a topic holds PRESENCE_HORIZON messages beyond the chunk: a topic with no message by then counts
+    as absent (every nscbf channel of the series writes at tick 0). Messages of a topic must come in log-time order (a recorder writes them so); one that comes
     after its tick was given out is a RecordingError. `peak_buffered` (messages held at once) shows the memory
     bound: chunk_ticks plus what one file chunk (100 ms) holds, per topic, whatever the length."""
 
@@ -585,7 +592,9 @@ class SeriesStream:
                                      "comes after its tick was read (messages out of log-time order: "
                                      "read_recording reads such a file whole)")
             buf.append(msg)
-            if len(buf) % check_every == 0 and all(len(b) >= self.chunk_ticks for b in buffers.values()):
+            if len(buf) % check_every == 0 and all(len(b) >= self.chunk_ticks for b in buffers.values()) and (
+                    self._sources is not None or buffers.keys() >= self._keys.keys()
+                    or len(buf) >= self.chunk_ticks + PRESENCE_HORIZON):
                 self.peak_buffered = max(self.peak_buffered, sum(len(b) for b in buffers.values()))
                 yield from self._give(buffers, final=False)
         self.peak_buffered = max(self.peak_buffered, sum(len(b) for b in buffers.values()))
