@@ -88,10 +88,21 @@ impl PointMotion {
 /// sign(h) |h|^omega: the class-K term for any sign of h and any omega > 0, never NaN for finite h.
 pub fn class_k(h: f64, omega: f64) -> f64 {
     if h == 0.0 {
-        0.0
-    } else {
-        h.signum() * h.abs().powf(omega)
+        return 0.0;
     }
+    let m = h.abs();
+    // powf costs ~120 instructions, a quarter of a row; the exponents scenes use need none of it (exact
+    // for 1 and 2, within an ulp of powf for 1.5).
+    let power = if omega == 1.0 {
+        m
+    } else if omega == 1.5 {
+        m * m.sqrt()
+    } else if omega == 2.0 {
+        m * m
+    } else {
+        m.powf(omega)
+    };
+    h.signum() * power
 }
 
 /// Builds the row for one pair; `motion` holds the products of J_i, rho_i's Jacobian on the link.

@@ -360,12 +360,15 @@ fn synthetic_row(settings: &SafetySettings, d: f64, d_s_extra: f64, jac: Mat3x7,
 
 #[test]
 fn class_k_is_odd_and_finite_for_fractional_omega() {
-    for omega in [0.3, 0.5, 1.0, 2.7] {
-        for h in [-5.0, -1e-300, -0.0, 0.0, 1e-300, 3.0] {
+    for omega in [0.3, 0.5, 1.0, 1.5, 2.0, 2.7] {
+        for h in [-5.0, -1e-300, -0.0, 0.0, 1e-300, 0.37, 3.0] {
             let v = class_k(h, omega);
             assert!(v.is_finite());
             assert_eq!(v, -class_k(-h, omega));
             assert!(v * h >= 0.0);
+            // The shortcuts for omega = 1, 1.5, 2 agree with powf to an ulp.
+            let pow = h.signum() * h.abs().powf(omega);
+            assert!((v - pow).abs() <= 2.0 * f64::EPSILON * pow.abs(), "omega {omega}, h {h}: {v} vs {pow}");
         }
     }
     assert!((class_k(-4.0, 0.5) + 2.0).abs() < 1e-15);
