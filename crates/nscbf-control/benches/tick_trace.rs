@@ -10,6 +10,8 @@
 //! - every tick, and the ticks where Clarabel is called (the QP binds: neither skipped nor z = 0
 //!   feasible), as p50 / p90 / p99 / p99.9 / max: the median over repeats, and the spread (min-max)
 //!   of the repeats' values;
+//! - every tick's fastest repeat (p50 .. max of the per-tick minimum over repeats): the tick's own cost,
+//!   without what other processes add to one repeat but not to all (preemption, cache misses);
 //! - Clarabel's statuses: how many ticks end in each, with their median tick time and iterations;
 //! - a check that the replay commands the recorded torque bit for bit (the trace is the episode's).
 //!
@@ -257,9 +259,19 @@ impl Targets {
     }
 }
 
-/// Prints the trace's tables; returns the medians over repeats of (all-tick p50, Clarabel-tick p50,
-/// all-tick p99.9).
-fn report(trace: &Trace, repeats: usize) -> (f64, f64, f64) {
+/// The trace's figures that `main` compares with the targets (us).
+struct TraceFigures {
+    /// Medians over repeats: p50 of all ticks, of the ticks that call Clarabel, p99.9 of all ticks.
+    p50: f64,
+    p50_qp: f64,
+    p999: f64,
+    /// p99.9 of each tick's fastest repeat: the tick's own cost, without the preemptions and cache misses
+    /// that other processes cause in one repeat but not in every one.
+    p999_fastest: f64,
+}
+
+/// Prints the trace's tables and returns its figures.
+fn report(trace: &Trace, repeats: usize) -> TraceFigures {
     let same = |t: &Tick| t.obstacles.clone();
     let max_obstacles = trace.ticks.first().map_or(1, |t| t.obstacles.len()).max(1);
     let Replay { times: first, infos, tau_diff, .. } = replay(trace, &same, max_obstacles, true);
@@ -277,6 +289,9 @@ fn report(trace: &Trace, repeats: usize) -> (f64, f64, f64) {
     print_row("all", trace.ticks.len(), &all_s);
     print_row("Clarabel called (QP binds)", clarabel.iter().filter(|&&c| c).count(), &qp_s);
     print_row("no Clarabel call", clarabel.iter().filter(|&&c| !c).count(), &summary(&other));
+    let fastest = (0..trace.ticks.len()).map(|k| runs.iter().map(|r| r[k]).min().unwrap_or(0));
+    let fastest_s = summary(&[histogram(fastest)]);
+    print_row("all, each tick's fastest", trace.ticks.len(), &fastest_s);
     // Per status: count, median tick time (all repeats), median and max iterations.
     let mut by_status: BTreeMap<&str, (Vec<u64>, Vec<u64>)> = BTreeMap::new();
     for (k, i) in infos.iter().enumerate() {
@@ -299,7 +314,7 @@ fn report(trace: &Trace, repeats: usize) -> (f64, f64, f64) {
     } else {
         println!("  WARNING: replay torque differs from the recorded one by up to {tau_diff:.3e} Nm (trace not from this build?)");
     }
-    (all_s[0].0, qp_s[0].0, all_s[3].0)
+    TraceFigures { p50: all_s[0].0, p50_qp: qp_s[0].0, p999: all_s[3].0, p999_fastest: fastest_s[3].0 }
 }
 
 /// The trace's point plus `n - 1` points on a sphere of 0.15 m around it (Fibonacci lattice), 0.05 m radius.
@@ -409,12 +424,13 @@ fn main() {
     println!("tick timer (benches/tick_trace.rs): Controller::step per tick, wall clock");
     let mut targets = Targets { lines: Vec::new() };
     for (i, t) in traces.iter().enumerate() {
-        let (p50, p50_qp, p999) = report(t, repeats);
+        let f = report(t, repeats);
         if i == 0 || t.name == "join_boxes" {
             targets.lines.clear();
-            targets.check(&format!("{}: p50, all ticks", t.name), p50, 10.0);
-            targets.check(&format!("{}: p50, ticks where the QP binds", t.name), p50_qp, 25.0);
-            targets.check(&format!("{}: p99.9, all ticks (load-sensitive)", t.name), p999, 60.0);
+            targets.check(&format!("{}: p50, all ticks", t.name), f.p50, 10.0);
+            targets.check(&format!("{}: p50, ticks where the QP binds", t.name), f.p50_qp, 25.0);
+            targets.check(&format!("{}: p99.9, all ticks (load-sensitive)", t.name), f.p999, 60.0);
+            targets.check(&format!("{}: p99.9, each tick's fastest repeat", t.name), f.p999_fastest, 60.0);
         }
     }
     let sweep_trace = traces.iter().find(|t| t.ticks.first().is_some_and(|x| x.obstacles.len() == 1)).filter(|_| !no_sweep);
