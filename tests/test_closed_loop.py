@@ -186,8 +186,9 @@ def test_fast_null_space_at_small_inertia_stays_stable(tmp_path) -> None:
     d_applied, m_n = rec["/safety"]["d_applied"], rec["/controller"]["m_n"]
     n = min(len(d_applied), len(m_n))
     assert np.min(m_n[:n]) < 0.03  # the case the bounds are for
-    # m_n is a plot signal, recorded with 12 mantissa bits (relative error < 2^-13, docs/recording.md)
-    assert np.all(d_applied[:n] * sc.dt / m_n[:n] <= limit * (1 + 2.0 ** -12))
+    # m_n and d_applied are plot signals, recorded with 10 mantissa bits (relative error < 2^-11 each,
+    # docs/recording.md)
+    assert np.all(d_applied[:n] * sc.dt / m_n[:n] <= limit * (1 + 2.0 ** -9))
     assert res.metrics["qp_infeasible_ticks"] > 0  # the fallback is exercised too
     assert res.metrics["qd_limit_ratio_max"] < 1.0
     assert res.metrics["torque_saturation_ticks"] == 0

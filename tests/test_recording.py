@@ -65,9 +65,14 @@ def rot_xyzw(q) -> np.ndarray:
     return quat_matrix(q.w, q.x, q.y, q.z)
 
 
+#: What is only drawn (/tf, the moving /scene entities) keeps 12 mantissa bits: a relative error <= 2^-13
+#: (docs/recording.md).
+DRAWN_REL = 2.0 ** -13
+
+
 def quat_matrix(w: float, x: float, y: float, z: float) -> np.ndarray:
     n = math.sqrt(x * x + y * y + z * z + w * w)
-    assert abs(n - 1) < 1e-7, "unit quaternion"  # /tf and /scene poses: single precision (drawn only)
+    assert abs(n - 1) <= DRAWN_REL, "unit quaternion"  # /tf and /scene poses: rounded (drawn only)
     return np.array([
         [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
@@ -247,12 +252,12 @@ def test_messages_carry_what_the_controller_computed(episode, model):
     topics = read_all(path)
     links = [c["link"] for c in model.capsules()]
 
-    def f32(v):  # plot-only fields: single precision rounded to 12 mantissa bits, to nearest (docs/recording.md)
+    def f32(v):  # plot-only fields: single precision rounded to 10 mantissa bits, to nearest (docs/recording.md)
         bits = np.asarray(v, dtype=np.float32).view(np.uint32)
-        out = ((bits + np.uint32(1 << 10)) & ~np.uint32((1 << 11) - 1)).view(np.float32)
+        out = ((bits + np.uint32(1 << 12)) & ~np.uint32((1 << 13) - 1)).view(np.float32)
         return float(out) if out.ndim == 0 else out
 
-    assert f32(1.0 + 2.0 ** -13) == 1.0 + 2.0 ** -12 and f32(1.0 + 2.0 ** -14) == 1.0  # the rule itself
+    assert f32(1.0 + 2.0 ** -11) == 1.0 + 2.0 ** -10 and f32(1.0 + 2.0 ** -12) == 1.0  # the rule itself
 
     for k in range(TICKS):
         js = topics["/joint_states"][k][3]
@@ -273,6 +278,10 @@ def test_messages_carry_what_the_controller_computed(episode, model):
         np.testing.assert_array_equal([link.h for link in s.links], f32(tel["h"]))
         np.testing.assert_array_equal([link.obstacle for link in s.links], tel["obstacle"])
         assert s.h_min == tel["h_min"] and s.tank == tel["tank"]
+        assert (s.dk_n, s.dd_n) == (tel["dk_n"], tel["dd_n"])  # metric inputs: exact
+        # plot-only: their exact values are k_n + dk_n and d_n + dd_n, from the doubles above
+        assert (s.k_applied, s.d_applied) == (f32(tel["k_applied"]), f32(tel["d_applied"]))
+        assert (tel["k_applied"], tel["d_applied"]) == (c.k_n + s.dk_n, c.d_n + s.dd_n)
         assert (s.qp_active, s.infeasible) == (tel["qp_active"], tel["infeasible"])
         (o,) = s.obstacles
         assert o.name == "obstacle_0" and o.radius == f32(HEAD_RADIUS)
@@ -286,7 +295,8 @@ def test_messages_carry_what_the_controller_computed(episode, model):
 
 
 def test_tf_frames_are_the_urdf_links_and_compose_to_the_model_poses(episode, model):
-    """/tf is drawn only: single precision (docs/recording.md), so the chain composes to 1e-6."""
+    """/tf is drawn only: 12 mantissa bits (docs/recording.md); the chain of nine frames composes to 1 mm
+    and 1e-3 in the rotation's entries."""
     path, fed, _, _ = episode
     links = model.link_names
     for j, (_, _, message, decoded) in enumerate(read_all(path)["/tf"]):
@@ -302,7 +312,7 @@ def test_tf_frames_are_the_urdf_links_and_compose_to_the_model_poses(episode, mo
             world[tr.child_frame_id] = world[tr.parent_frame_id] @ t
         expected = model.link_poses(fed["q"][j * VISUAL_EVERY])
         for i, name in enumerate(links):
-            np.testing.assert_allclose(world[name], expected[i], atol=1e-6, err_msg=name)
+            np.testing.assert_allclose(world[name], expected[i], atol=1e-3, err_msg=name)
 
 
 def test_scene_draws_capsules_head_reference_and_coloured_clearance_lines(episode, model):
@@ -335,24 +345,24 @@ def test_scene_draws_capsules_head_reference_and_coloured_clearance_lines(episod
         assert [e.id for e in decoded.entities] == ids
         k = j * VISUAL_EVERY
         (head,) = entities["obstacles"].spheres
-        np.testing.assert_allclose(vec(head.pose.position), fed["head"][k], rtol=1e-7, atol=1e-12)
+        np.testing.assert_allclose(vec(head.pose.position), fed["head"][k], rtol=DRAWN_REL, atol=1e-12)
         assert head.size.x == pytest.approx(2 * HEAD_RADIUS)
         arrows = entities["reference"].arrows
         assert len(arrows) == 3
         for axis, arrow in enumerate(arrows):
-            np.testing.assert_allclose(vec(arrow.pose.position), ref_pos, rtol=1e-7, atol=1e-12)
-            np.testing.assert_allclose(rot_xyzw(arrow.pose.orientation)[:, 0], ref_rot[:, axis], atol=1e-7)
+            np.testing.assert_allclose(vec(arrow.pose.position), ref_pos, rtol=DRAWN_REL, atol=1e-12)
+            np.testing.assert_allclose(rot_xyzw(arrow.pose.orientation)[:, 0], ref_rot[:, axis], atol=8 * DRAWN_REL)
         (line,) = entities["clearances"].lines
         assert line.type == 2  # LINE_LIST
         s = safety[message.log_time]
         pairs = [i for i, o in enumerate(s["obstacle"]) if o >= 0]
         assert len(line.points) == 2 * len(pairs) == len(line.colors)
         for n, i in enumerate(pairs):
-            np.testing.assert_allclose(vec(line.points[2 * n]), fed["head"][k], rtol=1e-7, atol=1e-12)
-            np.testing.assert_allclose(vec(line.points[2 * n + 1]), s["rho"][i], rtol=1e-7, atol=1e-12)
+            np.testing.assert_allclose(vec(line.points[2 * n]), fed["head"][k], rtol=DRAWN_REL, atol=1e-12)
+            np.testing.assert_allclose(vec(line.points[2 * n + 1]), s["rho"][i], rtol=DRAWN_REL, atol=1e-12)
             for colour in line.colors[2 * n: 2 * n + 2]:
                 got = (colour.r, colour.g, colour.b, colour.a)
-                assert got == pytest.approx(documented_color(s["h"][i]), abs=1e-7)
+                assert got == pytest.approx(documented_color(s["h"][i]), abs=DRAWN_REL)
                 colours_seen.add("red" if s["h"][i] < 0 else "not red")
     assert colours_seen == {"red", "not red"}, "both sides of the colour map are exercised"
 

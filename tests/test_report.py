@@ -132,8 +132,8 @@ def test_fig4_plots_q_minus_q_mid_of_each_variant(recordings) -> None:
         assert np.array_equal(line.get_xdata(), raw(res.mcap_path, "/truth", "t"))
         assert np.allclose(line.get_ydata(), y, rtol=0, atol=1e-12)
         # the controller's own |q - q_mid| agrees (the sensor is exact; it is recorded at plotting precision,
-        # 12 mantissa bits: relative error <= 2^-13)
-        assert np.allclose(line.get_ydata(), raw(res.mcap_path, "/controller", "q_mid_dist"), rtol=2.0 ** -13,
+        # 10 mantissa bits: relative error <= 2^-11)
+        assert np.allclose(line.get_ydata(), raw(res.mcap_path, "/controller", "q_mid_dist"), rtol=2.0 ** -11,
                            atol=1e-9)
         assert line.get_label().endswith(f"({v})")
 

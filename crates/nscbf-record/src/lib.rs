@@ -59,9 +59,10 @@ use serde::Serialize;
 
 pub use episode::{EpisodeRecorder, CONTROLLER_TOPIC, JOINT_STATES_TOPIC, SAFETY_TOPIC, TRUTH_TOPIC};
 pub use error::RecordError;
-pub use telemetry::{plot_f32, TruthSample, PLOT_MANTISSA_BITS};
+pub use telemetry::{plot_f32, round_mantissa, TruthSample, PLOT_MANTISSA_BITS};
 pub use scene::{
-    barrier_color, BoxVisual, CapsuleVisual, Clearance, ModelVisual, ObstacleCapsule, SceneState, Sphere, WORLD_FRAME,
+    barrier_color, BoxVisual, CapsuleVisual, Clearance, ModelVisual, ObstacleCapsule, SceneState, Sphere,
+    DRAWN_MANTISSA_BITS, WORLD_FRAME,
 };
 use scene::{drawn, first_non_finite, quaternion, static_scene, SceneMessage};
 use sink::SharedFile;
@@ -437,7 +438,7 @@ impl Recorder {
             m.child_frame_id.clear();
             m.child_frame_id.push_str(f.child);
             m.timestamp = stamp;
-            // Drawn only (the exact state is on /joint_states): single precision, see scene::drawn.
+            // Drawn only (the exact state is on /joint_states): rounded, see scene::drawn.
             m.translation = Some(FgVector3 {
                 x: drawn(p.x),
                 y: drawn(p.y),

@@ -379,11 +379,15 @@ impl SceneMessage {
     }
 }
 
-/// What is only drawn is written at single precision (a relative 6e-8, far below a pixel): the zeroed
-/// low mantissa bytes are what zstd then stores almost for free (docs/recording.md). The exact state is
-/// on /joint_states, /safety and /truth.
+/// Mantissa bits (of f32's 23) that what is only drawn keeps: a relative 1.2e-4 (2^-13), 0.1 mm at 1 m
+/// and, in a quaternion, 2.4e-4 rad: far below what a 3D view shows (docs/recording.md).
+pub const DRAWN_MANTISSA_BITS: u32 = 12;
+
+/// What is only drawn (`/tf`, the moving `/scene` entities) is rounded to [`DRAWN_MANTISSA_BITS`]: the
+/// zeroed low mantissa bits are what zstd then stores almost for free (docs/recording.md). The exact
+/// state is on /joint_states, /safety and /truth.
 pub(crate) fn drawn(x: f64) -> f64 {
-    f64::from(x as f32)
+    f64::from(crate::telemetry::round_mantissa(x as f32, DRAWN_MANTISSA_BITS))
 }
 
 fn drawn_pose(p: &mut Option<Pose>) {
@@ -496,8 +500,10 @@ mod tests {
             // the sphere, then the capsule's cylinder and its two end spheres; nothing left from before
             assert_eq!((e.spheres.len(), e.cylinders.len()), (3, 1));
             let size = e.cylinders[0].size.unwrap_or_default();
-            // drawn at single precision (`drawn`)
-            assert!((size.z - 0.2).abs() < 1e-7 && (size.x - 0.1).abs() < 1e-7);
+            // drawn with DRAWN_MANTISSA_BITS (`drawn`): a relative 2^-13
+            let bound = 2f64.powi(-(DRAWN_MANTISSA_BITS as i32) - 1);
+            assert!((size.z - 0.2).abs() <= bound * 0.2 && (size.x - 0.1).abs() <= bound * 0.1);
+            assert_eq!(size.z, drawn(size.z), "rounded once, to the documented bits");
         }
         assert_eq!(first_non_finite(&state), None);
         let bad = [ObstacleCapsule { b: Vector3::new(f64::NAN, 0.0, 0.0), ..arm[0] }];

@@ -9,21 +9,26 @@ use nscbf_control::{NominalTelemetry, Obstacle};
 
 use crate::proto;
 
-/// Mantissa bits a plot-only signal keeps (of f32's 23): a relative error below 2^-13 = 1.2e-4, far
-/// below a plot's pixel, and zero low bits that zstd stores almost for free (docs/recording.md, Size).
-/// Metric inputs are never rounded: they are doubles, written exactly.
-pub const PLOT_MANTISSA_BITS: u32 = 12;
+/// Mantissa bits a plot-only signal keeps (of f32's 23): a relative error below 2^-11 = 4.9e-4, under
+/// half a pixel of a 1000-pixel plot whose axis reaches the value (three significant digits), and zero
+/// low bits that zstd stores almost for free (docs/recording.md, Size). Metric inputs are never rounded:
+/// they are doubles, written exactly.
+pub const PLOT_MANTISSA_BITS: u32 = 10;
 
 /// `x` as a plot-only single: rounded to nearest with [`PLOT_MANTISSA_BITS`] mantissa bits (ties away
 /// from zero); NaN, infinities and values whose rounding would overflow f32 keep their f32 value.
 pub fn plot_f32(x: f64) -> f32 {
-    const DROP: u32 = 23 - PLOT_MANTISSA_BITS;
-    let v = x as f32;
-    if !v.is_finite() {
+    round_mantissa(x as f32, PLOT_MANTISSA_BITS)
+}
+
+/// `v` rounded to nearest with `bits` (1..=23) of its 23 mantissa bits, ties away from zero; NaN,
+/// infinities and values whose rounding would overflow f32 are returned as they are.
+pub fn round_mantissa(v: f32, bits: u32) -> f32 {
+    let drop = 23 - bits.clamp(1, 23);
+    if !v.is_finite() || drop == 0 {
         return v;
     }
-    let bits = v.to_bits();
-    let rounded = f32::from_bits((bits + (1 << (DROP - 1))) & !((1 << DROP) - 1));
+    let rounded = f32::from_bits((v.to_bits() + (1 << (drop - 1))) & !((1 << drop) - 1));
     if rounded.is_finite() { rounded } else { v }
 }
 
@@ -169,8 +174,8 @@ pub(crate) fn safety(
     set_string(&mut out.h_min_link, h_min_link.map_or("", String::as_str));
     out.dk_n = tel.dk_n;
     out.dd_n = tel.dd_n;
-    out.k_applied = tel.k_applied;
-    out.d_applied = tel.d_applied;
+    out.k_applied = plot_f32(tel.k_applied);
+    out.d_applied = plot_f32(tel.d_applied);
     out.tank = tel.tank;
     out.alpha = plot_f32(tel.alpha);
     set_string(&mut out.qp_status, tel.qp_status.as_str());
@@ -246,5 +251,8 @@ mod tests {
         assert_eq!(plot_f32(f64::INFINITY), f32::INFINITY);
         assert_eq!(plot_f32(f64::from(f32::MAX)), f32::MAX, "no overflow to infinity");
         assert_eq!(plot_f32(-0.5), -0.5);
+        assert_eq!(round_mantissa(1.0 + 2f32.powi(-13), 12), 1.0 + 2f32.powi(-12), "a tie rounds away from zero");
+        assert_eq!(round_mantissa(1.0 + 2f32.powi(-14), 12), 1.0);
+        assert_eq!(round_mantissa(0.1, 23), 0.1, "all 23 bits: unchanged");
     }
 }

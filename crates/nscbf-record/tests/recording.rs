@@ -9,6 +9,7 @@ use foxglove::messages::{FrameTransforms, Log, SceneUpdate};
 use foxglove::Decode;
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use nscbf_record::{
+    round_mantissa, DRAWN_MANTISSA_BITS,
     barrier_color, seconds_to_nanos, CapsuleVisual, Clearance, FramePose, LogLevel,
     Metadata, RecordError, RecordOptions, Recorder, SceneState, Sphere,
 };
@@ -214,8 +215,8 @@ fn channels_schemas_counts_times_and_metadata_round_trip() -> Result<(), Box<dyn
             assert_eq!(ts.total_nanos(), m.log_time);
             let (p, q) = (x.translation.ok_or("tr")?, x.rotation.ok_or("rot")?);
             let want = pose(t, k);
-            // Drawn only: the poses rounded to single precision, nothing else lost.
-            let single = |v: f64| f64::from(v as f32);
+            // Drawn only: the poses rounded to DRAWN_MANTISSA_BITS, nothing else lost.
+            let single = |v: f64| f64::from(round_mantissa(v as f32, DRAWN_MANTISSA_BITS));
             let (w, r) = (want.translation.vector, want.rotation);
             assert_eq!([p.x, p.y, p.z], [w.x, w.y, w.z].map(single));
             assert_eq!([q.x, q.y, q.z, q.w], [r.i, r.j, r.k, r.w].map(single));
@@ -249,7 +250,8 @@ fn channels_schemas_counts_times_and_metadata_round_trip() -> Result<(), Box<dyn
         assert_eq!((line.points.len(), line.colors.len()), (2 * k, 2 * k));
         for (c, h) in line.colors.iter().zip([-0.1, -0.1, 2.0, 2.0]) {
             let want = barrier_color(h, RecordOptions::default().h_green);
-            assert_eq!([c.r, c.g, c.b, c.a], want.map(|v| f64::from(v as f32))); // drawn: single precision
+            let drawn = |v: f64| f64::from(round_mantissa(v as f32, DRAWN_MANTISSA_BITS));
+            assert_eq!([c.r, c.g, c.b, c.a], want.map(drawn));
         }
         // The reference triad's arrows point along the world x, y, z axes (identity reference).
         for (a, axis) in s.entities[1]
