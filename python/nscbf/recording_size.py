@@ -1,12 +1,15 @@
 """How big a recording is, and where its bytes go: runs a scenario (default join_boxes, ns_qp) into a
 temporary folder (or reads an existing file with --file) and prints the file's size, split into what
-every file carries once (the /models meshes, zstd-compressed as in the chunks) and the rest per
-simulated minute; then per channel the message count, the bytes before compression, the bytes its
-messages take compressed on their own (zstd at the recorder's level, in the file's own chunks: an
+every file carries once (the /models meshes, the schemas, metadata and attachments, the summary) and the
+rest per simulated minute; then per channel the message count, the bytes before compression, the bytes
+its messages take compressed on their own (zstd at the recorder's level, in the file's own chunks: an
 attribution, since the chunks compress the channels together) and the bytes of its message indexes
-(16 per message, outside the chunks, uncompressed: Foxglove's indexed reader needs them).
-With --levels, also the trade-off of zstd's level: the file's chunks recompressed at several levels,
-with the CPU time per tick that costs (the zstd C library through python-zstandard, one thread).
+(16 per message, outside the chunks, uncompressed: Foxglove's indexed reader needs them); then every
+byte of the file, once: the per-time parts (those channel figures, the message record headers, what
+compressing them together costs, the indexes, the chunk framing) and the once-per-file parts.
+With --levels, also the trade-off of zstd's level: the file's chunks recompressed at several levels as
+the writer compresses (streamed), with the CPU time per tick that costs (the zstd C library through
+python-zstandard, one thread).
 docs/recording.md quotes the output; --write-doc rewrites that quote in place.
 
     python -m nscbf.recording_size [SCENARIO] [--variant V] [--file MCAP] [--levels] [--write-doc docs/recording.md]
@@ -76,12 +79,20 @@ def breakdown(path: Path) -> tuple[Counter, Counter, Counter, Counter]:
                         raw[topic] += len(inner.data)
                         per_channel.setdefault(topic, bytearray()).extend(inner.data)
                 for topic, b in per_channel.items():
-                    packed[topic] += len(compressor.compress(bytes(b)))
+                    packed[topic] += len(compress_as_the_writer(compressor, bytes(b)))
     return count, raw, packed, index
 
 
 #: The levels --levels tries.
-LEVELS = (1, 3, 9, 15, 19)
+LEVELS = (1, 2, 3, 4, 6, 9, 15, 19)
+
+
+def compress_as_the_writer(compressor: zstandard.ZstdCompressor, data: bytes) -> bytes:
+    """`data` compressed as the MCAP writer compresses a chunk: streamed, its size not known in advance,
+    so zstd takes a level's parameters for inputs of unknown size (with the size given, it would take
+    those for small inputs: at levels 15 and up, far stronger ones that the writer never gets)."""
+    stream = compressor.compressobj(size=-1)
+    return stream.compress(data) + stream.flush()
 
 
 def chunk_contents(path: Path) -> list[bytes]:
@@ -101,11 +112,12 @@ def chunk_contents(path: Path) -> list[bytes]:
 
 def levels_report(path: Path, ticks: int, duration_s: float) -> str:
     chunks = chunk_contents(path)
-    lines = ["zstd level: chunk bytes (MB per simulated second, without /models) and CPU per tick (us)"]
+    lines = ["zstd level: chunk bytes (MB per simulated second, without /models) and CPU per tick (us),",
+             "compressed as the writer does (streamed, size unknown)"]
     for level in LEVELS:
         compressor = zstandard.ZstdCompressor(level=level)
         t0 = time.process_time()
-        size = sum(len(compressor.compress(c)) for c in chunks)
+        size = sum(len(compress_as_the_writer(compressor, c)) for c in chunks)
         cpu = time.process_time() - t0
         lines.append(f"  level {level:2}: {size / 1e6 / duration_s:.3f} MB/s, {cpu / ticks * 1e6:6.1f} us per tick")
     return "\n".join(lines)
@@ -189,10 +201,10 @@ def accounting(path: Path) -> tuple[Counter, Counter]:
                     headers.extend(rec[:RECORD_PREFIX + MESSAGE_HEADER])
                 else:
                     definitions.extend(rec)
-            parts = {f"{t} messages": len(compressor.compress(bytes(b))) for t, b in messages.items()}
-            parts["message record headers"] = len(compressor.compress(bytes(headers)))
+            parts = {f"{t} messages": len(compress_as_the_writer(compressor, bytes(b))) for t, b in messages.items()}
+            parts["message record headers"] = len(compress_as_the_writer(compressor, bytes(headers)))
             if definitions:
-                parts["schema and channel records in chunks"] = len(compressor.compress(bytes(definitions)))
+                parts["schema and channel records in chunks"] = len(compress_as_the_writer(compressor, bytes(definitions)))
             for k, v in parts.items():
                 (once if k in (f"{ONCE} messages", "schema and channel records in chunks") else per_time)[k] += v
             carrier["mixing"] += len(record) - header - sum(parts.values())
