@@ -259,6 +259,12 @@ impl Targets {
     }
 }
 
+/// Each tick's fastest time over the repeats (ns).
+fn fastest_per_tick(runs: &[Vec<u64>]) -> impl Iterator<Item = u64> + '_ {
+    let ticks = runs.first().map_or(0, Vec::len);
+    (0..ticks).map(move |k| runs.iter().map(|r| r[k]).min().unwrap_or(0))
+}
+
 /// The trace's figures that `main` compares with the targets (us).
 struct TraceFigures {
     /// Medians over repeats: p50 of all ticks, of the ticks that call Clarabel, p99.9 of all ticks.
@@ -289,8 +295,7 @@ fn report(trace: &Trace, repeats: usize) -> TraceFigures {
     print_row("all", trace.ticks.len(), &all_s);
     print_row("Clarabel called (QP binds)", clarabel.iter().filter(|&&c| c).count(), &qp_s);
     print_row("no Clarabel call", clarabel.iter().filter(|&&c| !c).count(), &summary(&other));
-    let fastest = (0..trace.ticks.len()).map(|k| runs.iter().map(|r| r[k]).min().unwrap_or(0));
-    let fastest_s = summary(&[histogram(fastest)]);
+    let fastest_s = summary(&[histogram(fastest_per_tick(&runs))]);
     print_row("all, each tick's fastest", trace.ticks.len(), &fastest_s);
     // Per status: count, median tick time (all repeats), median and max iterations.
     let mut by_status: BTreeMap<&str, (Vec<u64>, Vec<u64>)> = BTreeMap::new();
@@ -333,11 +338,23 @@ fn cover(tick: &Tick, n: usize) -> Vec<Obstacle> {
     out
 }
 
-/// Prints the sweep; returns the all-tick p50 at 32 points and the cost per extra point (us).
-fn sweep(trace: &Trace, repeats: usize) -> (f64, f64) {
+/// The sweep's figures (us): the all-tick p50 at 32 points and the cost per extra point, from the medians
+/// over repeats and from each tick's fastest repeat.
+struct SweepFigures {
+    p50_32: f64,
+    per_point: f64,
+    p50_32_fastest: f64,
+    per_point_fastest: f64,
+}
+
+/// Prints the sweep and returns its figures.
+fn sweep(trace: &Trace, repeats: usize) -> SweepFigures {
     println!("\n{}: obstacle points sweep (the trace's point + a 0.15 m sphere cover), {repeats} repeats", trace.name);
-    println!("  {:>6}  {:>6}  {:>16}  {:>16}  {:>10}  {:>8}", "points", "rows", "all p50 us", "Clarabel p50 us", "p99.9 us", "Clarabel");
-    let mut p50 = Vec::new();
+    println!(
+        "  {:>6}  {:>6}  {:>16}  {:>16}  {:>10}  {:>8}  {:>12}",
+        "points", "rows", "all p50 us", "Clarabel p50 us", "p99.9 us", "Clarabel", "fastest p50"
+    );
+    let (mut p50, mut p50_fastest) = (Vec::new(), Vec::new());
     for n in SWEEP {
         let f = |t: &Tick| cover(t, n);
         let Replay { times: first, infos, .. } = replay(trace, &f, n, true);
@@ -348,22 +365,27 @@ fn sweep(trace: &Trace, repeats: usize) -> (f64, f64) {
         let clarabel: Vec<bool> = infos.iter().map(TickInfo::clarabel).collect();
         let all = summary(&runs.iter().map(|r| histogram(r.iter().copied())).collect::<Vec<_>>());
         let qp = summary(&runs.iter().map(|r| histogram(r.iter().zip(&clarabel).filter(|(_, &c)| c).map(|(t, _)| *t))).collect::<Vec<_>>());
+        let fastest = summary(&[histogram(fastest_per_tick(&runs))]);
         let mut rows: Vec<u64> = infos.iter().map(|i| i.rows).collect();
         rows.sort_unstable();
         println!(
-            "  {n:>6}  {:>6}  {:>7.1} [{:.1}-{:.1}]  {:>7.1} [{:.1}-{:.1}]  {:>10.1}  {:>8}",
+            "  {n:>6}  {:>6}  {:>7.1} [{:.1}-{:.1}]  {:>7.1} [{:.1}-{:.1}]  {:>10.1}  {:>8}  {:>12.1}",
             rows.get(rows.len() / 2).copied().unwrap_or(0),
             all[0].0, all[0].1, all[0].2, qp[0].0, qp[0].1, qp[0].2, all[3].0,
-            clarabel.iter().filter(|&&c| c).count()
+            clarabel.iter().filter(|&&c| c).count(),
+            fastest[0].0
         );
         p50.push((n, all[0].0));
+        p50_fastest.push((n, fastest[0].0));
     }
-    if let (Some(&(n0, a)), Some(&(n1, b))) = (p50.first(), p50.last()) {
-        let per_point = (b - a) / (n1 - n0) as f64;
-        println!("  cost per extra point (all-tick p50): {per_point:.2} us");
-        return (b, per_point);
-    }
-    (f64::NAN, f64::NAN)
+    // (p50 at the last count, its growth per point from the first count)
+    let ends = |v: &[(usize, f64)]| match (v.first(), v.last()) {
+        (Some(&(n0, a)), Some(&(n1, b))) => (b, (b - a) / (n1 - n0) as f64),
+        _ => (f64::NAN, f64::NAN),
+    };
+    let ((p50_32, per_point), (p50_32_fastest, per_point_fastest)) = (ends(&p50), ends(&p50_fastest));
+    println!("  cost per extra point (all-tick p50): {per_point:.2} us (each tick's fastest repeat: {per_point_fastest:.2} us)");
+    SweepFigures { p50_32, per_point, p50_32_fastest, per_point_fastest }
 }
 
 fn main() {
@@ -435,9 +457,11 @@ fn main() {
     }
     let sweep_trace = traces.iter().find(|t| t.ticks.first().is_some_and(|x| x.obstacles.len() == 1)).filter(|_| !no_sweep);
     if let Some(t) = sweep_trace {
-        let (p50_32, per_point) = sweep(t, repeats);
-        targets.check(&format!("{}: p50 with 32 obstacle points", t.name), p50_32, 40.0);
-        targets.check(&format!("{}: cost per extra point", t.name), per_point, 1.0);
+        let f = sweep(t, repeats);
+        targets.check(&format!("{}: p50 with 32 obstacle points", t.name), f.p50_32, 40.0);
+        targets.check(&format!("{}: cost per extra point", t.name), f.per_point, 1.0);
+        targets.check(&format!("{}: 32 points, each tick's fastest repeat", t.name), f.p50_32_fastest, 40.0);
+        targets.check(&format!("{}: per extra point, each tick's fastest", t.name), f.per_point_fastest, 1.0);
     }
     println!("\nissue 10 targets (wall clock on this machine, medians over repeats; docs/performance.md):");
     for line in &targets.lines {
