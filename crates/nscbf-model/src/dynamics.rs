@@ -53,27 +53,28 @@ impl RobotModel {
         for b in (0..NV).rev() {
             let (inr, v) = (&d.inertia[b], &d.velocity[b]);
             ic += inr;
-            bc += (spatial::cross_force_matrix(v) * inr - inr * spatial::cross_motion_matrix(v)
-                + spatial::force_cross_bar_matrix(&(inr * v)))
-                * 0.5;
+            // I symmetric and v x* = -(v x)^T make I (v x) the transpose of -(v x*) I: one product.
+            let force_side = spatial::cross_force_matrix(v) * inr;
+            bc += (force_side + force_side.transpose() + spatial::force_cross_bar_matrix(&(inr * v))) * 0.5;
             composite[b] = ic;
             coriolis_composite[b] = bc;
         }
         // M_ij = S_i . Ic_m S_j and C_ij = S_i . (Ic_m Sdot_j + Bc_m S_j), m = max(i, j): body m is the
-        // first one moved by both joints.
+        // first one moved by both joints. Body j's products serve column j above the diagonal and, with Ic_j
+        // symmetric, row j left of it: M_jk = (Ic_j S_j) . S_k, C_jk = (Ic_j S_j) . Sdot_k + (Bc_j^T S_j) . S_k
+        // (so M comes out exactly symmetric).
         let g0 = join(&Vector3::zeros(), &-self.gravity);
         for j in 0..NV {
-            // Rows i <= j share body m = j: its two products with column j are formed once.
             let (ic, bc) = (&composite[j], &coriolis_composite[j]);
             let (mass_col, coriolis_col) = (ic * d.motion[j], ic * d.motion_dot[j] + bc * d.motion[j]);
+            let coriolis_row = bc.tr_mul(&d.motion[j]);
             for i in 0..=j {
                 d.mass[(i, j)] = d.motion[i].dot(&mass_col);
                 d.coriolis[(i, j)] = d.motion[i].dot(&coriolis_col);
             }
-            for i in j + 1..NV {
-                let (ic, bc) = (&composite[i], &coriolis_composite[i]);
-                d.mass[(i, j)] = d.motion[i].dot(&(ic * d.motion[j]));
-                d.coriolis[(i, j)] = d.motion[i].dot(&(ic * d.motion_dot[j] + bc * d.motion[j]));
+            for k in 0..j {
+                d.mass[(j, k)] = mass_col.dot(&d.motion[k]);
+                d.coriolis[(j, k)] = mass_col.dot(&d.motion_dot[k]) + coriolis_row.dot(&d.motion[k]);
             }
             // RNEA at qd = qdd = 0: every body accelerates with -g, the backward pass sums Ic_j (-g).
             d.gravity[j] = d.motion[j].dot(&(composite[j] * g0));

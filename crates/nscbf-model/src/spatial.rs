@@ -47,7 +47,8 @@ pub(crate) fn cross_force_matrix(v: &Vector6<f64>) -> Matrix6<f64> {
     blocks(&w, &u, &Matrix3::zeros(), &w)
 }
 
-/// The matrix of `m -> v x m`: `[[wx, 0], [ux, wx]]`.
+/// The matrix of `m -> v x m`: `[[wx, 0], [ux, wx]]` (-cross_force_matrix(v)^T, which the dynamics use).
+#[cfg(test)]
 pub(crate) fn cross_motion_matrix(v: &Vector6<f64>) -> Matrix6<f64> {
     let (w, u) = (ang(v).cross_matrix(), lin(v).cross_matrix());
     blocks(&w, &Matrix3::zeros(), &u, &w)
