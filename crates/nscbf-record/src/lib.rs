@@ -225,8 +225,10 @@ impl Pending {
         self.messages.push((ns, self.bytes.len()));
     }
 
-    /// Gives every message to the MCAP writer, in time order, and empties the buffers.
-    fn write_out(&mut self) {
+    /// Gives every message to the MCAP writer, in time order, and empties the buffers. They keep their
+    /// memory for the next chunk (no allocation once a channel's chunk has its size), unless a one-off
+    /// (the meshes on /models) made them larger than `keep` bytes.
+    fn write_out(&mut self, keep: usize) {
         let mut start = 0;
         for &(ns, end) in &self.messages {
             if let Some(data) = self.bytes.get(start..end) {
@@ -236,6 +238,9 @@ impl Pending {
         }
         self.bytes.clear();
         self.messages.clear();
+        if self.bytes.capacity() > keep {
+            self.bytes.shrink_to(keep);
+        }
     }
 }
 /// An open recording. Finish it with [`Recorder::finish`] to see any error; dropping it finishes too.
@@ -670,8 +675,9 @@ impl Recorder {
 
     /// Gives the open chunk's messages to the MCAP writer, channel by channel.
     fn write_pending(&mut self) {
+        let keep = usize::try_from(self.chunk_size).unwrap_or(usize::MAX);
         for p in &mut self.pending {
-            p.write_out();
+            p.write_out(keep);
         }
     }
 
