@@ -243,6 +243,7 @@ impl Pending {
         }
     }
 }
+
 /// An open recording. Finish it with [`Recorder::finish`] to see any error; dropping it finishes too.
 pub struct Recorder {
     path: PathBuf,
