@@ -10,7 +10,7 @@ use pyo3::types::PyDict;
 use nscbf_control::safety::capsule::{point_kinematics, ClosestPoint, WorldSegment};
 use nscbf_control::safety::{BarrierInput, BarrierRow, QpRow, QpSolverSettings, SafetyLayer, SafetySettings, TwoVarQp};
 use nscbf_control::Obstacle;
-use nscbf_model::{Mat3x7, Mat6x7, Mat7, RobotData, Vec7};
+use nscbf_model::{Mat3x7, Mat7, RobotData, Vec7};
 
 use crate::convert::{obstacles_into, rows, vector};
 use crate::error::{guard, value_error};
@@ -38,10 +38,9 @@ fn capsule_distances<'py>(
         let mut d = Array2::<f64>::zeros((caps.len(), k));
         let mut n = Array3::<f64>::zeros((caps.len(), k, 3));
         let mut jac = Array4::<f64>::zeros((caps.len(), k, 3, 7));
-        let mut fj = Mat6x7::zeros();
         let mut j = Mat3x7::zeros();
         for (ci, cap) in caps.iter().enumerate() {
-            let seg = WorldSegment::compute(&model, &data, cap.frame, &cap.a, &cap.b, &Vec7::zeros(), &mut fj);
+            let seg = WorldSegment::compute(&data, cap.frame, &cap.a, &cap.b, &Vector3::zeros());
             for (pi, p) in points.iter().enumerate() {
                 let cp = ClosestPoint::compute(&seg, &Vector3::new(p[0], p[1], p[2]), None);
                 point_kinematics(&model, &data, cap.frame, &cp.rho, &mut j);

@@ -3,7 +3,7 @@
 //! the link and Jdot_i qd. Everything is written into caller-owned storage; nothing allocates.
 
 use nalgebra::{Vector3, Vector6};
-use nscbf_model::{point_force, point_motion, Mat3x7, Mat6x7, Mat7, Mat7x6, RobotData, RobotModel, Vec7, NV};
+use nscbf_model::{point_force, point_motion, Mat3x7, Mat7, Mat7x6, RobotData, RobotModel, Vec7, NV};
 
 use super::barrier::PointMotion;
 use super::Obstacle;
@@ -31,17 +31,9 @@ pub struct WorldSegment {
 }
 
 impl WorldSegment {
-    /// The segment of capsule `(frame, a, b)` at the pose in `data`; `frame_jac` is scratch for the
-    /// frame's 6x7 Jacobian, whose angular rows give omega = J_w qd.
-    pub fn compute(
-        model: &RobotModel,
-        data: &RobotData,
-        frame: usize,
-        a: &Vector3<f64>,
-        b: &Vector3<f64>,
-        qd: &Vec7,
-        frame_jac: &mut Mat6x7,
-    ) -> Self {
+    /// The segment of capsule `(frame, a, b)` at the pose in `data`, turning at `omega`, the angular
+    /// velocity of the frame ([`BodyTerms::angular_velocity`]; zero at rest).
+    pub fn compute(data: &RobotData, frame: usize, a: &Vector3<f64>, b: &Vector3<f64>, omega: &Vector3<f64>) -> Self {
         let pose = match data.frame_poses.get(frame) {
             Some(p) => p,
             None => return Self::default(),
@@ -49,8 +41,6 @@ impl WorldSegment {
         let wa = pose * nalgebra::Point3::from(*a);
         let wb = pose * nalgebra::Point3::from(*b);
         let e = wb - wa;
-        model.frame_jacobian(data, frame, frame_jac);
-        let omega = frame_jac.fixed_rows::<3>(3) * qd;
         Self { a: wa.coords, e, e_dot: omega.cross(&e) }
     }
 }
@@ -238,6 +228,11 @@ impl BodyTerms {
         self.velocity = model.body_motions(data, qd);
         self.minv_c_qd = model.body_motions(data, minv_c_qd);
         model.body_inverse_inertia_jacobians(data, mass_inv, &mut self.minv_jt);
+    }
+
+    /// The angular velocity of `frame` (zero for a frame that does not move).
+    pub fn angular_velocity(&self, model: &RobotModel, frame: usize) -> Vector3<f64> {
+        model.frame_body(frame).filter(|&b| b < NV).map_or_else(Vector3::zeros, |b| self.velocity[b].fixed_rows::<3>(0).into_owned())
     }
 
     /// The row's products for the world point `rho` held on `frame` and the direction `n`: those of

@@ -17,7 +17,7 @@ mod telemetry;
 mod tests;
 
 use nalgebra::Vector3;
-use nscbf_model::{Mat6x7, Mat7, RobotData, RobotModel, Vec7};
+use nscbf_model::{Mat7, RobotData, RobotModel, Vec7};
 
 use crate::error::ControlError;
 
@@ -272,7 +272,6 @@ pub struct SafetyLayer {
     /// lo, hi of the last tick's box.
     last_box: ([f64; 2], [f64; 2]),
     bodies: BodyTerms,
-    frame_jac: Mat6x7,
     telemetry: SafetyTelemetry,
 }
 
@@ -314,7 +313,6 @@ impl SafetyLayer {
             proposed: LayerState::initial(settings),
             last_box: ([0.0; 2], [0.0; 2]),
             bodies: BodyTerms::default(),
-            frame_jac: Mat6x7::zeros(),
             telemetry: SafetyTelemetry::default(),
         };
         layer.reset();
@@ -397,7 +395,8 @@ impl SafetyLayer {
             u_nominal: input.u_nominal,
         };
         for (ci, cap) in self.capsules.iter().enumerate() {
-            let seg = WorldSegment::compute(input.model, input.data, cap.frame, &cap.a, &cap.b, input.qd, &mut self.frame_jac);
+            let omega = self.bodies.angular_velocity(input.model, cap.frame);
+            let seg = WorldSegment::compute(input.data, cap.frame, &cap.a, &cap.b, &omega);
             if let Some(s) = self.segments.get_mut(ci) {
                 *s = seg;
             }

@@ -479,7 +479,7 @@ fn point_jacobian_of_the_closest_point_matches_finite_differences() {
         model.update(&mut data, &q, &qd);
         let p = Vector3::new(rng.random_range(-0.6..0.6), rng.random_range(-0.6..0.6), rng.random_range(0.0..1.2));
         for cap in model.capsules() {
-            let seg = WorldSegment::compute(&model, &data, cap.frame, &cap.a, &cap.b, &qd, &mut nscbf_model::Mat6x7::zeros());
+            let seg = WorldSegment::compute(&data, cap.frame, &cap.a, &cap.b, &frame_angular_velocity(&model, &data, cap.frame, &qd));
             let cp = ClosestPoint::compute(&seg, &p, None);
             let jdot_qd = super::capsule::point_kinematics(&model, &data, cap.frame, &cp.rho, &mut jac);
             // rho held on the link: its coordinates in the link frame stay fixed.
@@ -518,6 +518,13 @@ fn point_jacobian_of_the_closest_point_matches_finite_differences() {
     assert!(worst < 1e-7, "{worst}");
 }
 
+/// omega = J_w qd from the frame's Jacobian (the definition).
+fn frame_angular_velocity(model: &RobotModel, data: &RobotData, frame: usize, qd: &Vec7) -> Vector3<f64> {
+    let mut jac = nscbf_model::Mat6x7::zeros();
+    model.frame_jacobian(data, frame, &mut jac);
+    jac.fixed_rows::<3>(3) * qd
+}
+
 #[test]
 fn per_body_point_motion_equals_the_one_from_the_point_jacobian() {
     // What the layer forms per body (BodyTerms) against the products of each closest point's own J_i.
@@ -534,9 +541,11 @@ fn per_body_point_motion_equals_the_one_from_the_point_jacobian() {
         bodies.update(&model, &data, &qd, &minv, &mcq);
         let p = Vector3::new(rng.random_range(-0.6..0.6), rng.random_range(-0.6..0.6), rng.random_range(0.0..1.2));
         for cap in model.capsules() {
-            let seg = WorldSegment::compute(&model, &data, cap.frame, &cap.a, &cap.b, &qd, &mut nscbf_model::Mat6x7::zeros());
+            let seg = WorldSegment::compute(&data, cap.frame, &cap.a, &cap.b, &frame_angular_velocity(&model, &data, cap.frame, &qd));
             let cp = ClosestPoint::compute(&seg, &p, None);
             let jdot_qd = super::capsule::point_kinematics(&model, &data, cap.frame, &cp.rho, &mut jac);
+            let omega = frame_angular_velocity(&model, &data, cap.frame, &qd);
+            assert!((bodies.angular_velocity(&model, cap.frame) - omega).amax() < 1e-13 * (1.0 + omega.amax()));
             let want = PointMotion::from_jacobian(&jac, &jdot_qd, &cp.n, &qd, &minv, &mcq);
             let got = bodies.point(&model, &data, cap.frame, &cp.rho, &cp.n);
             let scale = 1.0 + want.minv_jt_n.amax() + want.velocity.amax() + want.j_minv_c_qd.amax();
