@@ -153,6 +153,26 @@ def test_task_feedforward_removes_the_posture_effect(join_boxes) -> None:
     assert abs(res["ns_qp"].metrics["h_min"] - join_boxes["ns_qp"].metrics["h_min"]) < 0.01
 
 
+def test_speed_guard_holds_qd_max_through_a_near_singular_posture() -> None:
+    """assembly_cell episode 981: its random task takes ns_qp's arm through a near-singular posture, where
+    tracking the reference asks more joint speed than the Panda has (docs/soundness.md). With the joint speed guard (default) no joint of either variant exceeds the guard's 0.95 qd_max
+    beyond the 1 kHz steps; without it ns_qp passes qd_max, so the case exercises the guard."""
+    from nscbf.campaign import family as fam
+
+    sc = fam.sample(fam.load(REPO / "scenarios" / "families" / "assembly_cell.toml"), 981).scenario
+    res = {r.variant: r.metrics for r in runner.run_variants(sc, ["no_qp", "ns_qp"], None, progress=False,
+                                                              record=False)}
+    off = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), speed_guard=False))
+    unguarded = runner.run_variants(off, ["ns_qp"], None, progress=False, record=False)[0].metrics
+    print(f"\nqd / qd_max: ns_qp {res['ns_qp']['qd_limit_ratio_max']:.3f}, no_qp {res['no_qp']['qd_limit_ratio_max']:.3f}, "
+          f"ns_qp without the guard {unguarded['qd_limit_ratio_max']:.3f}")
+    assert unguarded["qd_limit_ratio_max"] > 1.0 and unguarded["speed_guard_ticks"] == 0
+    assert res["ns_qp"]["speed_guard_ticks"] > 0
+    for m in res.values():
+        assert m["contacts"] == 0
+        assert m["qd_limit_ratio_max"] <= 0.95 * 1.01
+
+
 def test_join_boxes_tank_stays_above_delta(join_boxes) -> None:
     res = join_boxes["ns_qp"]
     sc = scn.load(REPO / "scenarios" / "join_boxes.toml")

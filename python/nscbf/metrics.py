@@ -16,6 +16,7 @@ parts in Scenario.parts order; per-pair series may also be (N, L), one part):
                            replaces the safety_distance argument
     ctrl_h_min (N,)        the controller's own h_min
     qp_active (N,), qp_infeasible (N,), torque_saturated (N,), rate_limited (N,)  booleans
+    speed_guarded (N,)     optional boolean: the joint speed guard clamped some joint (absent: never)
     tank (N,)              energy tank T (J)
     k_n, d_n, dk_n, dd_n (N,)  nominal null-space stiffness and damping and the QP's variation of them
 
@@ -209,6 +210,9 @@ class EpisodeMetrics:
         self.runs["qp_active"].add(series["qp_active"], t)
         for key in ("qp_active", "qp_infeasible", "torque_saturated", "rate_limited"):
             self._add_count(key, series[key])
+        # Recordings made before the speed guard carry no such field: no tick was guarded.
+        if "speed_guarded" in series:
+            self._add_count("speed_guarded", series["speed_guarded"])
         self.tank_min = min(self.tank_min, float(np.min(series["tank"])))
         ctrl = np.asarray(series["ctrl_h_min"], dtype=float)
         i_c = int(np.argmin(ctrl))
@@ -293,6 +297,7 @@ class EpisodeMetrics:
             "contact_events": self.runs["contacts"].count,
             "torque_saturation_ticks": c.get("torque_saturated", 0),
             "rate_limit_ticks": c.get("rate_limited", 0),
+            "speed_guard_ticks": c.get("speed_guarded", 0),
             # the null-space stiffness and damping the QP left at the end, as a fraction of nominal (1: restored)
             "k_n_final_ratio": self._final_ratio("k_n", "dk_n"),
             "d_n_final_ratio": self._final_ratio("d_n", "dd_n"),

@@ -82,6 +82,7 @@ SERIES: dict[str, tuple[str, str]] = {
     "d_applied": ("/safety", "d_applied"),
     "torque_saturated": ("/controller", "torque_saturated"),
     "rate_limited": ("/controller", "rate_limited"),
+    "speed_guarded": ("/controller", "speed_guarded"),
     "k_n": ("/controller", "k_n"),
     "d_n": ("/controller", "d_n"),
     "q_mid_dist": ("/controller", "q_mid_dist"),
@@ -91,12 +92,13 @@ SERIES: dict[str, tuple[str, str]] = {
 }
 
 #: Series the runner stores as booleans (the channel carries a count or a flag).
-BOOLEAN_SERIES = frozenset({"qp_active", "qp_infeasible", "torque_saturated", "rate_limited", "demanding"})
+BOOLEAN_SERIES = frozenset({"qp_active", "qp_infeasible", "torque_saturated", "rate_limited", "speed_guarded",
+                            "demanding"})
 
 #: What `compute_metrics` reads (see nscbf.metrics).
 METRICS_SERIES = ("t", "q", "qd", "tip_position", "tip_quat", "ref_position", "ref_quat", "surface", "centre",
                   "closing", "contacts", "ctrl_h_min", "qp_active", "qp_infeasible", "tank",
-                  "torque_saturated", "rate_limited", "k_n", "d_n", "dk_n", "dd_n", "demanding", "fallback_ticks",
+                  "torque_saturated", "rate_limited", "speed_guarded", "k_n", "d_n", "dk_n", "dd_n", "demanding", "fallback_ticks",
                   "manipulability")
 
 #: Metadata record with compute_metrics' parameters: a_br, safety_distance (JSON list), q_mid (JSON list).

@@ -641,6 +641,7 @@ def _allocate(n: int, parts: int, links: int) -> dict[str, np.ndarray]:
         "ctrl_h_min": np.zeros(n), "qp_active": np.zeros(n, dtype=bool),
         "qp_infeasible": np.zeros(n, dtype=bool), "tank": np.zeros(n),
         "torque_saturated": np.zeros(n, dtype=bool), "rate_limited": np.zeros(n, dtype=bool),
+        "speed_guarded": np.zeros(n, dtype=bool),
         "k_n": np.zeros(n), "d_n": np.zeros(n), "dk_n": np.zeros(n), "dd_n": np.zeros(n),
         "q_d": np.zeros((n, 7)), "demanding": np.zeros(n, dtype=bool), "fallback_ticks": np.zeros(n, dtype=int),
         "manipulability": np.zeros(n),

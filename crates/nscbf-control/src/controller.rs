@@ -8,7 +8,7 @@ use nscbf_model::{Mat7, RobotData, RobotModel, Vec7};
 
 use crate::error::ControlError;
 use crate::impedance::{decoupling_torque, nullspace_torque, pose_error, task_feedforward_torque, task_torque, TaskSpace};
-use crate::limits::TorqueLimiter;
+use crate::limits::{Guarded, JointSpeedGuard, TorqueLimiter};
 use crate::nullspace::{null_space, NullSpace, NullSpaceTracker};
 use crate::q_desired::{solve_q_desired, solve_q_desired_reusing, QDesiredEvaluation, QDesiredSolution};
 use crate::safety::{BarrierInput, SafetyInput, SafetyLayer};
@@ -97,6 +97,8 @@ pub struct Controller {
     /// The q_D solver's final evaluation (at `q_d` once a tick commits), the next solve's first iterate.
     q_d_evaluation: Option<QDesiredEvaluation>,
     limiter: TorqueLimiter,
+    /// None when `speed_guard` is off.
+    speed_guard: Option<JointSpeedGuard>,
     safety: SafetyLayer,
     tau: Vec7,
     nominal: NominalTelemetry,
@@ -111,7 +113,9 @@ impl Controller {
         }
         let safety = SafetyLayer::new(settings.safety(), &model, settings.max_obstacles())?;
         let limiter = TorqueLimiter::new(model.tau_max() * settings.torque_limit_scale(), settings.torque_rate_limit() * dt);
-        let q_mid = model.q_mid();
+        let speed_guard = settings
+            .speed_guard()
+            .then(|| JointSpeedGuard::new(model.qd_max() * settings.speed_guard_fraction(), settings.speed_guard_rate()));
         let nominal = NominalTelemetry {
             k_n: settings.nullspace_stiffness(),
             d_n: settings.nullspace_damping(),
@@ -121,9 +125,10 @@ impl Controller {
             data: RobotData::new(&model),
             solver_data: RobotData::new(&model),
             tracker: NullSpaceTracker::default(),
-            q_d: q_mid,
+            q_d: model.q_mid(),
             q_d_evaluation: None,
             limiter,
+            speed_guard,
             safety,
             tau: Vec7::zeros(),
             nominal,
@@ -238,7 +243,13 @@ impl Controller {
         finite_computed("safety variation z", &[dk_n, dd_n], t)?;
         let tau_qp = nullspace_torque(&ns.n_t, spring, v_n, dk_n, dd_n);
 
-        let limited = self.limiter.apply(&(u_nominal + tau_qp + data.gravity));
+        // The speed guard acts last before the limits, on everything the laws above ask for.
+        let tau_motion = u_nominal + tau_qp;
+        let guarded = self
+            .speed_guard
+            .map(|g| g.apply(&tau_motion, qd, &data.mass, &mass_inv, &(data.coriolis * qd)))
+            .unwrap_or(Guarded { correction: Vec7::zeros(), guarded: 0 });
+        let limited = self.limiter.apply(&(tau_motion + guarded.correction + data.gravity));
         finite_computed("commanded torque", limited.tau.as_slice(), t)?;
 
         // Commit the tick.
@@ -278,6 +289,7 @@ impl Controller {
         n.q_d_outside_limits = (0..q_min.len()).filter(|&i| sol.q[i] < q_min[i] || sol.q[i] > q_max[i]).count() as u32;
         n.torque_saturated = limited.saturated;
         n.rate_limited = limited.rate_limited;
+        n.speed_guarded = guarded.guarded;
         n.rank_deficient = ns.rank_deficient;
         Ok(&self.tau)
     }
@@ -528,7 +540,9 @@ mod tests {
 
     #[test]
     fn commanded_torque_respects_limits_and_rate_from_gravity() {
-        let mut c = controller(Variant::NoQp);
+        // Without the speed guard, which would otherwise bound the accelerations that saturate the torque.
+        let settings = ControllerSettings::builder().variant(Variant::NoQp).speed_guard(false).build().unwrap();
+        let mut c = Controller::new(panda(), settings, 1e-3).unwrap();
         let q = q0();
         c.reset(&q).unwrap();
         let g0 = c.data().gravity;
@@ -660,6 +674,45 @@ mod tests {
         );
         assert!(worst[0] > 3.0 * worst[1], "tip error {} m without, {} m with decoupling", worst[0], worst[1]);
         assert!(worst[0] > 3.0 * worst[2], "tip error {} m without, {} m with the feedforward", worst[0], worst[2]);
+    }
+
+    #[test]
+    fn speed_guard_holds_the_joint_speeds_where_the_impedance_demands_more() {
+        // A stiff task stepped 0.2 m sideways: (14) alone drives the joints past qd_max; with the guard every
+        // joint stays within the guard's limit (to the 1 kHz steps) and the tip still arrives.
+        let q0 = Vec7::from_column_slice(&[0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8]);
+        let mut peak = [0.0f64; 2];
+        for (k, guard) in [false, true].into_iter().enumerate() {
+            let settings = ControllerSettings::builder()
+                .variant(Variant::NoQp)
+                .cartesian_stiffness([1000.0, 1000.0, 1000.0, 50.0, 50.0, 50.0])
+                .speed_guard(guard)
+                .build()
+                .unwrap();
+            let mut c = Controller::new(panda(), settings, 1e-3).unwrap();
+            let mut data = RobotData::new(c.model());
+            c.model().update_kinematics(&mut data, &q0);
+            let mut reference = TaskReference::fixed(&data.tip_pose);
+            reference.position += Vector3::new(0.0, 0.2, 0.0);
+            let model = c.model().clone();
+            let (mut q, mut qd) = (q0, Vec7::zeros());
+            c.reset(&q).unwrap();
+            for i in 0..2000 {
+                let tau = *c.step(&ControlInput { t: i as f64 * 1e-3, q, qd, reference, obstacles: &[] }).unwrap();
+                model.update(&mut data, &q, &qd);
+                let qdd = data.mass.cholesky().unwrap().solve(&(tau - data.coriolis * qd - data.gravity));
+                qd += qdd * 1e-3;
+                q += qd * 1e-3;
+                let now = (0..7).map(|j| qd[j].abs() / model.qd_max()[j]).fold(0.0, f64::max);
+                peak[k] = peak[k].max(now);
+            }
+            if guard {
+                assert!(c.telemetry().nominal.task_error_norm_m < 0.01, "the tip did not arrive: {}", c.telemetry().nominal.task_error_norm_m);
+            }
+        }
+        eprintln!("peak |qd_i| / qd_max,i: {:.2} without the guard, {:.3} with it", peak[0], peak[1]);
+        assert!(peak[0] > 1.0, "the case does not exceed qd_max without the guard ({})", peak[0]);
+        assert!(peak[1] <= 0.95 * 1.01, "with the guard: {} x qd_max", peak[1]);
     }
 
     #[test]

@@ -1,13 +1,19 @@
-//! Torque saturation and torque-rate limiting of the commanded torque (gravity included), the way
-//! libfranka's `limitRate` treats a torque command: each joint's change from the last commanded torque is
-//! clamped to +-rate * dt. The torque is first saturated to +-tau_max * scale, then rate-limited; since the
-//! last command is itself within the saturation box, the result satisfies both limits.
+//! Torque saturation and torque-rate limiting of the commanded torque (gravity included), and the joint
+//! speed guard that acts before them. The torque is first saturated to +-tau_max * scale, then its change
+//! from the last commanded torque is limited to +-rate * dt on every joint; since the last command is
+//! itself within the saturation box, the result satisfies both limits.
+//!
+//! Unlike libfranka's `limitRate`, which clamps each joint's change on its own, the change is scaled by one
+//! factor for all joints, so that it keeps its direction: a joint-by-joint clamp turns a torque change into
+//! another one, whose component along a light inertial mode (joints 1 and 3 counter-rotating when their
+//! axes nearly align) can accelerate that mode far beyond what either torque asked for, and it undoes the
+//! speed guard's correction where that correction is a coupled torque M (clamp(a) - a).
 //!
 //! After `reset` the first command is limited against the gravity torque at the initial state (the
 //! controller passes G(q0)): the episode starts as if the robot had been holding itself in gravity
 //! compensation, as it does on the real arm before a torque controller takes over.
 
-use nscbf_model::Vec7;
+use nscbf_model::{Mat7, Vec7};
 
 /// Saturation box and rate limit, with the last commanded torque.
 #[derive(Debug, Clone, Copy)]
@@ -42,18 +48,19 @@ impl TorqueLimiter {
     /// The limited version of `tau` (does not change the limiter; `commit` it once it is sent).
     pub fn apply(&self, tau: &Vec7) -> Limited {
         let mut out = *tau;
-        let (mut saturated, mut rate_limited) = (0, 0);
+        let mut saturated = 0;
         for i in 0..out.len() {
             let l = self.tau_limit[i];
             if out[i].abs() > l {
                 out[i] = out[i].clamp(-l, l);
                 saturated += 1;
             }
-            let delta = out[i] - self.last[i];
-            if delta.abs() > self.max_step {
-                out[i] = self.last[i] + delta.clamp(-self.max_step, self.max_step);
-                rate_limited += 1;
-            }
+        }
+        let change = out - self.last;
+        let rate_limited = change.iter().filter(|d| d.abs() > self.max_step).count() as u32;
+        if rate_limited > 0 {
+            // One scale for every joint: the change keeps its direction (see the module doc).
+            out = self.last + change * (self.max_step / change.amax());
         }
         Limited { tau: out, saturated, rate_limited }
     }
@@ -66,6 +73,53 @@ impl TorqueLimiter {
     /// The last commanded torque.
     pub fn last(&self) -> &Vec7 {
         &self.last
+    }
+}
+
+/// Joint speed guard: a barrier on each joint's speed, enforced on the commanded acceleration. With the
+/// model's acceleration a = M^-1 (tau - C qd) (tau without gravity, which the command cancels), each joint
+/// keeps -rate (limit_i + qd_i) <= a_i <= rate (limit_i - qd_i), so |qd_i| approaches limit_i no faster
+/// than exponentially and a joint already beyond it is braked back. The torque is corrected by
+/// M (clamp(a) - a): the clamped joints get exactly their bound, every other joint keeps its acceleration,
+/// and a torque whose accelerations are inside the bounds passes unchanged.
+#[derive(Debug, Clone, Copy)]
+pub struct JointSpeedGuard {
+    limit: Vec7,
+    rate: f64,
+}
+
+/// What one application of the guard did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Guarded {
+    /// The torque correction M (clamp(a) - a) to add (zero when nothing binds).
+    pub correction: Vec7,
+    /// Joints whose acceleration was clamped.
+    pub guarded: u32,
+}
+
+impl JointSpeedGuard {
+    /// `limit`: per-joint speed limit (rad/s, > 0); `rate`: how fast a speed may close its gap to it (1/s).
+    pub fn new(limit: Vec7, rate: f64) -> Self {
+        Self { limit, rate }
+    }
+
+    /// The correction of `tau` (gravity excluded) at speed `qd`, with the mass matrix, its inverse and the
+    /// Coriolis and centrifugal torque C qd at that state.
+    pub fn apply(&self, tau: &Vec7, qd: &Vec7, mass: &Mat7, mass_inv: &Mat7, coriolis_qd: &Vec7) -> Guarded {
+        let a = mass_inv * (tau - coriolis_qd);
+        let mut delta = Vec7::zeros();
+        let mut guarded = 0;
+        for i in 0..7 {
+            let hi = self.rate * (self.limit[i] - qd[i]);
+            let lo = -self.rate * (self.limit[i] + qd[i]);
+            let clamped = a[i].clamp(lo, hi);
+            if clamped != a[i] {
+                delta[i] = clamped - a[i];
+                guarded += 1;
+            }
+        }
+        let correction = if guarded > 0 { mass * delta } else { Vec7::zeros() };
+        Guarded { correction, guarded }
     }
 }
 
@@ -127,5 +181,53 @@ mod tests {
             assert_eq!((r2.saturated, r2.rate_limited), (0, 0));
             l.commit(&r.tau);
         }
+    }
+
+    #[test]
+    fn speed_guard_bounds_the_model_acceleration_and_leaves_the_rest() {
+        use crate::controller::test_support::{panda, random_q};
+        use nscbf_model::RobotData;
+        let model = panda();
+        let mut data = RobotData::new(&model);
+        let limit = model.qd_max() * 0.95;
+        let rate = 20.0;
+        let guard = JointSpeedGuard::new(limit, rate);
+        let mut rng = StdRng::seed_from_u64(21);
+        let (mut bound, mut passed) = (0, 0);
+        for _ in 0..2000 {
+            let q = random_q(&model, &mut rng);
+            // speeds up to 1.1 x the guard's limit, so that some joints start beyond it
+            let qd = Vec7::from_fn(|i, _| rng.random_range(-1.1..1.1) * limit[i]);
+            model.update(&mut data, &q, &qd);
+            let m_inv = data.mass.cholesky().unwrap().inverse();
+            let c_qd = data.coriolis * qd;
+            // torques asking for accelerations of up to 30 rad/s^2, against bounds of ~4 .. 90 rad/s^2
+            let tau = data.mass * Vec7::from_fn(|_, _| rng.random_range(-30.0..30.0)) + c_qd;
+            let g = guard.apply(&tau, &qd, &data.mass, &m_inv, &c_qd);
+            let a = m_inv * (tau - c_qd);
+            let a_new = m_inv * (tau + g.correction - c_qd);
+            let mut clamped = 0;
+            for i in 0..7 {
+                let (lo, hi) = (-rate * (limit[i] + qd[i]), rate * (limit[i] - qd[i]));
+                let scale = 1e-9 * (1.0 + a[i].abs());
+                assert!(a_new[i] <= hi + scale && a_new[i] >= lo - scale, "joint {i}: {} not in [{lo}, {hi}]", a_new[i]);
+                if a[i] > hi || a[i] < lo {
+                    clamped += 1;
+                    // a clamped joint gets exactly its bound
+                    assert!((a_new[i] - a[i].clamp(lo, hi)).abs() <= scale);
+                } else {
+                    // every other joint keeps its acceleration
+                    assert!((a_new[i] - a[i]).abs() <= scale, "joint {i} moved from {} to {}", a[i], a_new[i]);
+                }
+            }
+            assert_eq!(g.guarded, clamped);
+            if clamped == 0 {
+                assert_eq!(g.correction, Vec7::zeros());
+                passed += 1;
+            } else {
+                bound += 1;
+            }
+        }
+        assert!(bound > 200 && passed > 200, "{bound} bound, {passed} passed: the sample tests little");
     }
 }

@@ -90,6 +90,9 @@ pub struct ControllerSettings {
     max_obstacles: usize,
     coriolis_decoupling: bool,
     task_feedforward: bool,
+    speed_guard: bool,
+    speed_guard_fraction: f64,
+    speed_guard_rate: f64,
     safety: SafetySettings,
 }
 
@@ -136,6 +139,9 @@ impl Default for ControllerSettings {
             max_obstacles: 32,
             coriolis_decoupling: false,
             task_feedforward: true,
+            speed_guard: true,
+            speed_guard_fraction: 0.95,
+            speed_guard_rate: 20.0,
             safety: SafetySettings::default(),
         }
     }
@@ -218,6 +224,11 @@ impl ControllerSettings {
                 format!("must be in [1, {MAX_OBSTACLES_LIMIT}], got {}", self.max_obstacles),
             ));
         }
+        let f = self.speed_guard_fraction;
+        if !(f.is_finite() && f > 0.0 && f <= 1.0) {
+            return Err(SettingsError::new("speed_guard_fraction", format!("must be in (0, 1], got {f:?}")));
+        }
+        positive("speed_guard_rate", self.speed_guard_rate)?;
         self.safety
             .validate()
             .map_err(|e| SettingsError::new(format!("safety.{}", e.key), e.reason))
@@ -278,6 +289,19 @@ impl ControllerSettings {
     /// cancels the velocity terms acting on the task ([`crate::impedance::task_feedforward_torque`]).
     pub fn task_feedforward(&self) -> bool {
         self.task_feedforward
+    }
+    /// Whether the joint speed guard ([`crate::limits::JointSpeedGuard`]) acts on the commanded torque.
+    pub fn speed_guard(&self) -> bool {
+        self.speed_guard
+    }
+    /// The guard's speed limit as a fraction of the model's qd_max,i, in (0, 1].
+    pub fn speed_guard_fraction(&self) -> f64 {
+        self.speed_guard_fraction
+    }
+    /// The guard's rate (1/s): each joint's speed may approach the guard's limit no faster than
+    /// exponentially at this rate.
+    pub fn speed_guard_rate(&self) -> f64 {
+        self.speed_guard_rate
     }
     /// The safety layer's settings (`[controller.safety]`).
     pub fn safety(&self) -> &SafetySettings {
@@ -384,6 +408,27 @@ impl ControllerSettingsBuilder {
     /// (issue 8's main-task deviation). False is the paper's (14) exactly.
     pub fn task_feedforward(mut self, on: bool) -> Self {
         self.inner.task_feedforward = on;
+        self
+    }
+    /// Default true: the commanded torque is corrected so that no joint's model acceleration drives its
+    /// speed past `speed_guard_fraction` qd_max ([`crate::limits::JointSpeedGuard`]), whatever the nominal
+    /// law, the QP or the fallback ask for. Near a singular posture the Cartesian impedance (14) demands
+    /// joint speed without bound (docs/soundness.md), and a real Panda answers a speed violation with a reflex stop. False leaves the torque as the laws give it.
+    pub fn speed_guard(mut self, on: bool) -> Self {
+        self.inner.speed_guard = on;
+        self
+    }
+    /// Default 0.95: 5 % of qd_max is left for what the model does not know (the plant's contacts, the
+    /// torque rate limit delaying the guard's correction by a tick or two).
+    pub fn speed_guard_fraction(mut self, f: f64) -> Self {
+        self.inner.speed_guard_fraction = f;
+        self
+    }
+    /// Default 20 /s: the speed may close its gap to the limit at 20 /s, i.e. the guard starts braking a joint
+    /// accelerating at a only within a / 20 rad/s of the limit (0.1 rad/s at 2 rad/s^2); at qd = 0 it allows
+    /// 20 x 0.95 qd_max ~ 41 rad/s^2, which the task never asks for. Slower rates brake earlier.
+    pub fn speed_guard_rate(mut self, r: f64) -> Self {
+        self.inner.speed_guard_rate = r;
         self
     }
     /// Default: the safety layer's defaults.

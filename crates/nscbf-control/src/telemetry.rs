@@ -65,6 +65,8 @@ pub struct NominalTelemetry {
     pub torque_saturated: u32,
     /// Joints clamped by the torque-rate limit this tick.
     pub rate_limited: u32,
+    /// Joints whose acceleration the joint speed guard clamped this tick.
+    pub speed_guarded: u32,
     /// J lost rank this tick; Z is the previous one projected.
     pub rank_deficient: bool,
 }
@@ -124,12 +126,13 @@ pub const NOMINAL_TELEMETRY_SCHEMA: &str = r##"{
     "q_d_outside_limits": {"type": "integer", "minimum": 0, "description": "joints of q_D outside the joint limits"},
     "torque_saturated": {"type": "integer", "minimum": 0, "description": "joints at the torque limit"},
     "rate_limited": {"type": "integer", "minimum": 0, "description": "joints clamped by the rate limit"},
+    "speed_guarded": {"type": "integer", "minimum": 0, "description": "joints whose acceleration the speed guard clamped"},
     "rank_deficient": {"type": "boolean", "description": "J lost rank; Z kept from the previous tick"}
   },
   "required": ["t", "tau", "tau_task", "tau_ns", "tau_qp", "tau_gravity", "task_error", "task_error_norm_m",
     "task_error_norm_rad", "z", "z_dq", "spring_saturated", "v_n", "m_n", "manipulability", "k_n", "d_n", "k_n_applied",
     "d_n_applied", "q_d", "q_mid_dist", "q_d_residual", "q_d_stationarity", "q_d_iterations", "q_d_converged",
-    "q_d_outside_limits", "torque_saturated", "rate_limited", "rank_deficient"],
+    "q_d_outside_limits", "torque_saturated", "rate_limited", "speed_guarded", "rank_deficient"],
   "additionalProperties": false
 }"##;
 

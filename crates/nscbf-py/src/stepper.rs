@@ -482,6 +482,7 @@ impl PyEpisodeStepper {
             ("qp_infeasible", s.qp_infeasible),
             ("torque_saturated", s.torque_saturated),
             ("rate_limited", s.rate_limited),
+            ("speed_guarded", s.speed_guarded),
             ("demanding", s.demanding),
         ] {
             out.set_item(key, v.into_pyarray(py))?;

@@ -145,6 +145,7 @@ pub struct EpisodeSeries {
     pub torque_saturated: Vec<bool>,
     /// Some joint clamped by the rate limit.
     pub rate_limited: Vec<bool>,
+    pub speed_guarded: Vec<bool>,
     /// Nominal null-space stiffness.
     pub k_n: Vec<f64>,
     /// Nominal null-space damping.
@@ -186,6 +187,7 @@ impl EpisodeSeries {
             tank: Vec::with_capacity(n),
             torque_saturated: Vec::with_capacity(n),
             rate_limited: Vec::with_capacity(n),
+            speed_guarded: Vec::with_capacity(n),
             k_n: Vec::with_capacity(n),
             d_n: Vec::with_capacity(n),
             dk_n: Vec::with_capacity(n),
@@ -465,6 +467,7 @@ impl EpisodeStepper {
         s.tank.push(saf.tank);
         s.torque_saturated.push(nom.torque_saturated > 0);
         s.rate_limited.push(nom.rate_limited > 0);
+        s.speed_guarded.push(nom.speed_guarded > 0);
         s.k_n.push(nom.k_n);
         s.d_n.push(nom.d_n);
         s.dk_n.push(saf.dk_n);

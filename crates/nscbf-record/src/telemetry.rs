@@ -130,6 +130,7 @@ pub(crate) fn nominal(out: &mut proto::NominalTelemetry, tel: &NominalTelemetry)
     out.q_d_outside_limits = tel.q_d_outside_limits;
     out.torque_saturated = tel.torque_saturated;
     out.rate_limited = tel.rate_limited;
+    out.speed_guarded = tel.speed_guarded;
     out.rank_deficient = tel.rank_deficient;
     out.spring_saturated = tel.spring_saturated;
 }
