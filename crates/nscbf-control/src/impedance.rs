@@ -109,11 +109,14 @@ impl TaskSpace {
     }
 }
 
-/// Manipulability sqrt(det J J^T) below which the feedforward is off, and above which it is whole.
-pub const FEEDFORWARD_FADE: (f64, f64) = (0.01, 0.03);
+/// Manipulability sqrt(det J J^T) below which the feedforward is off, and above which it is whole. Low:
+/// the joint speed guard bounds what the cancellation may demand near a singularity, so the feedforward
+/// stays on wherever tracking is possible, and only the last stretch before rank loss (where Lambda ~
+/// 1/sigma_min^2 grows without bound and the task space ceases to exist) falls back to (14) alone.
+pub const FEEDFORWARD_FADE: (f64, f64) = (0.001, 0.003);
 
-/// 0 below FEEDFORWARD_FADE.0, 1 above FEEDFORWARD_FADE.1, a C1 smoothstep between: near a singularity the exact cancellation
-/// asks Lambda ~ 1/sigma_min^2 of torque along the lost direction, where (14) alone is the safer law.
+/// 0 below FEEDFORWARD_FADE.0, 1 above FEEDFORWARD_FADE.1, a C1 smoothstep between: at a singularity the exact
+/// cancellation asks Lambda ~ 1/sigma_min^2 of torque along the lost direction, where (14) alone is the safer law.
 fn feedforward_fade(manipulability: f64) -> f64 {
     let (lo, hi) = FEEDFORWARD_FADE;
     let x = ((manipulability - lo) / (hi - lo)).clamp(0.0, 1.0);
