@@ -150,8 +150,13 @@ def test_deviation_flag_names_its_cause() -> None:
     assert d["main_task_deviation_t"] == pytest.approx(0.601)
     a["fallback_ticks"] = np.cumsum(a["t"] > 0.55)
     assert deviation(a, b)["main_task_flag"] == "fallback"
+    b["manipulability"] = np.full(b["t"].size, 0.01)  # the baseline's posture may be the singular one
+    assert deviation(a, b)["main_task_flag"] == "singular posture"
     a["manipulability"][:] = 0.01
     assert deviation(a, b)["main_task_flag"] == "singular posture"
+    b["speed_guarded"] = np.zeros(b["t"].size, dtype=bool)
+    b["speed_guarded"][580] = True
+    assert deviation(a, b)["main_task_flag"] == "speed guard"
     b["contacts"][550] = 1
     assert deviation(a, b)["main_task_flag"] == "contact"
     a["tip_position"] = b["tip_position"] + [0.004, 0, 0]  # below 5 mm: no flag

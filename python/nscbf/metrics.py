@@ -411,7 +411,7 @@ DEVIATION_CAUSE_TICKS = 500
 class MainTaskDeviation:
     """deviation_metrics online: `add` takes the same consecutive ticks of episode a and of b (no_qp),
     chunk by chunk (t, tip_position, tip_quat and, where present, manipulability, fallback_ticks,
-    contacts); only the last DEVIATION_CAUSE_TICKS ticks are kept, for the cause of a new peak."""
+    contacts, speed_guarded); only the last DEVIATION_CAUSE_TICKS ticks are kept, for the cause of a new peak."""
 
     def __init__(self) -> None:
         self.dp_max = -math.inf
@@ -427,23 +427,28 @@ class MainTaskDeviation:
         dr = quat_angle(a["tip_quat"][:n], b["tip_quat"][:n])
         self.dr_max = max(self.dr_max, float(dr.max()))
         # the window's columns: the kept tail, then this chunk
-        cols = {f"a_{k}": a[k][:n] for k in ("fallback_ticks", "contacts") if k in a}
-        cols.update({"b_contacts": b["contacts"][:n]} if "contacts" in b else {})
+        cols = {f"{x}_{k}": s[k][:n] for x, s in (("a", a), ("b", b)) for k in ("contacts", "speed_guarded") if k in s}
+        cols.update({"a_fallback_ticks": a["fallback_ticks"][:n]} if "fallback_ticks" in a else {})
         ext = {k: np.r_[self._tail.get(k, v[:0]), v] for k, v in cols.items()}
         offset = len(next(iter(ext.values()))) - n if ext else 0
         i = int(np.argmax(dp))
         if dp[i] > self.dp_max or self.peak is None:
             self.dp_max = float(dp[i])
             manip = float(a["manipulability"][i]) if "manipulability" in a else None
+            # the lower of the two episodes' manipulability: either may be the one that cannot track
+            low = min((float(s["manipulability"][i]) for s in (a, b) if "manipulability" in s), default=None)
             flag = None
             if dp[i] > DEVIATION_FLAG_M:
                 j = i + offset
                 recent = slice(max(0, j - DEVIATION_CAUSE_TICKS), j + 1)
                 fallback = "a_fallback_ticks" in ext and ext["a_fallback_ticks"][j] > ext["a_fallback_ticks"][recent.start]
                 contact = any(np.any(ext[k][recent] > 0) for k in ("a_contacts", "b_contacts") if k in ext)
+                guarded = any(np.any(ext[k][recent] > 0) for k in ("a_speed_guarded", "b_speed_guarded") if k in ext)
                 if contact:
                     flag = "contact"
-                elif manip is not None and manip < LOW_MANIPULABILITY:
+                elif guarded:
+                    flag = "speed guard"
+                elif low is not None and low < LOW_MANIPULABILITY:
                     flag = "singular posture"
                 elif fallback:
                     flag = "fallback"
@@ -464,9 +469,10 @@ def deviation_metrics(a: dict[str, F64], b: dict[str, F64]) -> dict[str, Any]:
     """main_task_deviation_m/_rad of episode a against b (no_qp), when the position deviation peaked
     (main_task_deviation_t), a's manipulability then, and for a deviation above 5 mm its likely cause
     (main_task_flag, checked in this order over the 0.5 s up to that instant: "contact" (the head touched
-    the robot in either episode: its push is no controller's doing), "singular posture" (manipulability
-    below 0.02), "fallback" (a's fallback acted) or "posture" (the null-space posture differs, so the task
-    tracks from another configuration)). The whole series at once through MainTaskDeviation."""
+    the robot in either episode: its push is no controller's doing), "speed guard" (the joint speed guard
+    held a joint in either episode: the reference asked for more joint speed than the Panda has), "singular
+    posture" (either episode's manipulability below 0.02 at the peak), "fallback" (a's fallback acted) or
+    "posture" (the null-space posture differs, so the task tracks from another configuration)). The whole series at once through MainTaskDeviation."""
     dev = MainTaskDeviation()
     dev.add(a, b)
     return dev.result()

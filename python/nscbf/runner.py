@@ -201,24 +201,29 @@ def run_variants(sc: scn.Scenario, variants: Sequence[str], out_dir: str | Path 
 
 
 class TipPathFile:
-    """An episode's tip path on disk (t, tip_position, tip_quat, contacts: 9 floats per tick), written
-    chunk by chunk by no_qp's run and read back, the same ticks, by each variant compared with it: the
-    main-task deviation without holding either episode in memory."""
+    """An episode's tip path on disk (t, tip_position, tip_quat, contacts, manipulability, speed_guarded:
+    11 floats per tick), written chunk by chunk by no_qp's run and read back, the same ticks, by each
+    variant compared with it: the main-task deviation and its cause without holding either episode in
+    memory."""
 
-    COLUMNS = 9
+    COLUMNS = 11
 
     def __init__(self, f: Any) -> None:
         self.f = f  # a binary file open for reading and writing (a TemporaryFile)
 
     def write(self, chunk: dict[str, np.ndarray]) -> None:
-        block = np.column_stack([chunk["t"], chunk["tip_position"], chunk["tip_quat"], chunk["contacts"]])
+        n = len(chunk["t"])
+        block = np.column_stack([chunk["t"], chunk["tip_position"], chunk["tip_quat"], chunk["contacts"],
+                                 chunk.get("manipulability", np.full(n, np.nan)),
+                                 chunk.get("speed_guarded", np.zeros(n))])
         self.f.seek(0, os.SEEK_END)
         self.f.write(block.astype("<f8").tobytes())
 
     def read(self, start: int, n: int) -> dict[str, np.ndarray]:
         self.f.seek(start * self.COLUMNS * 8)
         data = np.fromfile(self.f, dtype="<f8", count=n * self.COLUMNS).reshape(-1, self.COLUMNS)
-        return {"t": data[:, 0], "tip_position": data[:, 1:4], "tip_quat": data[:, 4:8], "contacts": data[:, 8]}
+        return {"t": data[:, 0], "tip_position": data[:, 1:4], "tip_quat": data[:, 4:8], "contacts": data[:, 8],
+                "manipulability": data[:, 9], "speed_guarded": data[:, 10]}
 
 
 def task_trajectory(sc: scn.Scenario, model: Any) -> Trajectory:
