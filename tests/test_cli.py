@@ -207,11 +207,12 @@ def test_summary_shows_max_task_error_and_a_dash_beyond_the_ttc_horizon() -> Non
 def test_episode_warnings_name_what_went_wrong() -> None:
     from nscbf.cli import episode_warnings
     m = {"duration_s": 6.0, "steps": 6000, "qd_limit_violation_ticks": 3, "qd_limit_ratio_max": 1.2,
-         "speed_reflex_events": 1, "stiffness_restored_t": None, "k_n_final_ratio": 0.5, "fallback_ticks": 250,
+         "speed_reflex_events": 1, "speed_guard_ticks": 40, "stiffness_restored_t": None, "k_n_final_ratio": 0.5, "fallback_ticks": 250,
          "main_task_flag": "fallback", "main_task_deviation_m": 0.012, "main_task_deviation_t": 2.5, "contacts": 0}
     w = "\n".join(episode_warnings(m))
     assert "3 ticks (up to 1.20 x qd_max; 1 reflex events)" in w
     assert "not restored by the end (k at 50 % of nominal)" in w
+    assert "speed guard held a joint on 40 ticks (0.040 s)" in w
     assert "fallback acted for 0.250 s (250 ticks)" in w
     assert "12.0 mm from no_qp at t = 2.500 s (cause: fallback)" in w
     assert episode_warnings({"duration_s": 1.0, "steps": 1000, "stiffness_restored_t": 0.0}) == []

@@ -165,12 +165,16 @@ TTC_HORIZON_S = 10.0
 
 def episode_warnings(m: dict[str, Any]) -> list[str]:
     """What the user must not miss in one episode's metrics (docs/metrics.md): speed limit violations,
-    reflexes, unrestored stiffness, time in the fallback, a flagged main-task deviation, contacts."""
+    reflexes, the speed guard acting, unrestored stiffness, time in the fallback, a flagged main-task
+    deviation, contacts."""
     out = []
     dt = m["duration_s"] / m["steps"] if m.get("steps") else 0.0
     if m.get("qd_limit_violation_ticks"):
         out.append(f"joint speed above the Panda's limit on {m['qd_limit_violation_ticks']} ticks "
                    f"(up to {m['qd_limit_ratio_max']:.2f} x qd_max; {m.get('speed_reflex_events', 0)} reflex events)")
+    if m.get("speed_guard_ticks"):
+        out.append(f"the joint speed guard held a joint on {m['speed_guard_ticks']} ticks ({m['speed_guard_ticks'] * dt:.3f} s): "
+                   "the laws asked for more joint speed than the guard's limit, and the task lagged instead")
     if m.get("tip_speed_violation_ticks"):
         out.append(f"tip speed above 1.7 m/s on {m['tip_speed_violation_ticks']} ticks "
                    f"(up to {m['tip_speed_max_m_s']:.2f} m/s)")

@@ -10,6 +10,7 @@ use crate::error::ControlError;
 use crate::impedance::{decoupling_torque, nullspace_torque, pose_error, task_feedforward_torque, task_torque, TaskSpace};
 use crate::limits::{Guarded, JointSpeedGuard, TorqueLimiter};
 use crate::nullspace::{null_space, NullSpace, NullSpaceTracker};
+use crate::observer::{MomentumObserver, OBSERVER_GAIN};
 use crate::q_desired::{solve_q_desired, solve_q_desired_reusing, QDesiredEvaluation, QDesiredSolution};
 use crate::safety::{BarrierInput, SafetyInput, SafetyLayer};
 use crate::settings::{ControllerSettings, QDesiredSettings, Variant};
@@ -99,6 +100,8 @@ pub struct Controller {
     limiter: TorqueLimiter,
     /// None when `speed_guard` is off.
     speed_guard: Option<JointSpeedGuard>,
+    /// The external torque the speed guard's prediction includes.
+    observer: MomentumObserver,
     safety: SafetyLayer,
     tau: Vec7,
     nominal: NominalTelemetry,
@@ -129,6 +132,7 @@ impl Controller {
             q_d_evaluation: None,
             limiter,
             speed_guard,
+            observer: MomentumObserver::new(OBSERVER_GAIN),
             safety,
             tau: Vec7::zeros(),
             nominal,
@@ -160,6 +164,7 @@ impl Controller {
         self.q_d = *q;
         self.q_d_evaluation = None;
         self.limiter.reset(&self.data.gravity);
+        self.observer.reset(&Vec7::zeros());
         self.tau = *self.limiter.last();
         self.safety.reset();
         Ok(())
@@ -243,11 +248,14 @@ impl Controller {
         finite_computed("safety variation z", &[dk_n, dd_n], t)?;
         let tau_qp = nullspace_torque(&ns.n_t, spring, v_n, dk_n, dd_n);
 
-        // The speed guard acts last before the limits, on everything the laws above ask for.
+        // The speed guard acts last before the limits, on everything the laws above ask for. It predicts the
+        // acceleration the arm will have, a person's push included (the observer's estimate): a push holding
+        // the arm back is no reason to cut the torque.
         let tau_motion = u_nominal + tau_qp;
+        let tau_ext = self.observer.estimate(&data.mass, qd);
         let guarded = self
             .speed_guard
-            .map(|g| g.apply(&tau_motion, qd, &data.mass, &mass_inv, &(data.coriolis * qd)))
+            .map(|g| g.apply(&(tau_motion + tau_ext), qd, &data.mass, &mass_inv, &(data.coriolis * qd)))
             .unwrap_or(Guarded { correction: Vec7::zeros(), guarded: 0 });
         let limited = self.limiter.apply(&(tau_motion + guarded.correction + data.gravity));
         finite_computed("commanded torque", limited.tau.as_slice(), t)?;
@@ -257,6 +265,7 @@ impl Controller {
         self.tracker.commit(&ns);
         self.q_d = sol.q;
         self.limiter.commit(&limited.tau);
+        self.observer.commit(&(limited.tau - data.gravity), &data.coriolis, qd, &tau_ext, self.dt);
         self.tau = limited.tau;
         let (k_applied, d_applied) = if with_ns { (k_n + dk_n, d_n + dd_n) } else { (0.0, 0.0) };
         let (q_min, q_max) = (self.model.q_min(), self.model.q_max());

@@ -11,6 +11,7 @@ mod nullspace;
 mod q_desired;
 mod impedance;
 mod limits;
+mod observer;
 mod telemetry;
 mod controller;
 pub mod safety;

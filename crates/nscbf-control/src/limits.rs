@@ -78,10 +78,13 @@ impl TorqueLimiter {
 
 /// Joint speed guard: a barrier on each joint's speed, enforced on the commanded acceleration. With the
 /// model's acceleration a = M^-1 (tau - C qd) (tau without gravity, which the command cancels), each joint
-/// keeps -rate (limit_i + qd_i) <= a_i <= rate (limit_i - qd_i), so |qd_i| approaches limit_i no faster
-/// than exponentially and a joint already beyond it is braked back. The torque is corrected by
-/// M (clamp(a) - a): the clamped joints get exactly their bound, every other joint keeps its acceleration,
-/// and a torque whose accelerations are inside the bounds passes unchanged.
+/// keeps min(-rate (limit_i + qd_i), 0) <= a_i <= max(rate (limit_i - qd_i), 0), so that no command drives
+/// |qd_i| toward limit_i faster than exponentially. The bounds stop at 0: a joint that is beyond the limit
+/// got there by an external force (in the simulation, a person's push), and the guard then only keeps the
+/// command from accelerating it further; braking it would make the arm resist the push, which raised the
+/// contact's severity in campaigns. The torque is corrected by M (clamp(a) - a): the clamped joints get
+/// exactly their bound, every other joint keeps its acceleration, and a torque whose accelerations are
+/// inside the bounds passes unchanged.
 #[derive(Debug, Clone, Copy)]
 pub struct JointSpeedGuard {
     limit: Vec7,
@@ -103,15 +106,15 @@ impl JointSpeedGuard {
         Self { limit, rate }
     }
 
-    /// The correction of `tau` (gravity excluded) at speed `qd`, with the mass matrix, its inverse and the
-    /// Coriolis and centrifugal torque C qd at that state.
+    /// The correction of `tau` (gravity excluded, the estimated external torque included) at speed `qd`,
+    /// with the mass matrix, its inverse and the Coriolis and centrifugal torque C qd at that state.
     pub fn apply(&self, tau: &Vec7, qd: &Vec7, mass: &Mat7, mass_inv: &Mat7, coriolis_qd: &Vec7) -> Guarded {
         let a = mass_inv * (tau - coriolis_qd);
         let mut delta = Vec7::zeros();
         let mut guarded = 0;
         for i in 0..7 {
-            let hi = self.rate * (self.limit[i] - qd[i]);
-            let lo = -self.rate * (self.limit[i] + qd[i]);
+            let hi = (self.rate * (self.limit[i] - qd[i])).max(0.0);
+            let lo = (-self.rate * (self.limit[i] + qd[i])).min(0.0);
             let clamped = a[i].clamp(lo, hi);
             if clamped != a[i] {
                 delta[i] = clamped - a[i];
@@ -208,7 +211,7 @@ mod tests {
             let a_new = m_inv * (tau + g.correction - c_qd);
             let mut clamped = 0;
             for i in 0..7 {
-                let (lo, hi) = (-rate * (limit[i] + qd[i]), rate * (limit[i] - qd[i]));
+                let (lo, hi) = ((-rate * (limit[i] + qd[i])).min(0.0), (rate * (limit[i] - qd[i])).max(0.0));
                 let scale = 1e-9 * (1.0 + a[i].abs());
                 assert!(a_new[i] <= hi + scale && a_new[i] >= lo - scale, "joint {i}: {} not in [{lo}, {hi}]", a_new[i]);
                 if a[i] > hi || a[i] < lo {
