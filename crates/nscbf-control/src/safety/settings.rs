@@ -142,7 +142,9 @@ pub struct SafetySettings {
     /// `"least_violation"` (default) or `"shutdown"` (the paper's).
     pub infeasible: InfeasiblePolicy,
     /// Weight w of the slack cost w s^2 in the first stage of `least_violation` (s in m/s^2 of dh/dt), > 0;
-    /// large, so that the first stage minimises s before |z|.
+    /// large, so that the first stage minimises s before |z|. Lower values weigh the violation against the
+    /// change of k and d (at 100 a violation of 0.1 m/s^2 costs what a change of 1.4 Nm/rad does): fewer
+    /// assembly_cell episodes end worse than no_qp, but stress_forearm loses its h_min >= 0 (docs/soundness.md).
     pub slack_weight: f64,
     /// Clarabel's limits and tolerances.
     pub solver: QpSolverSettings,

@@ -1074,6 +1074,8 @@ fn exact_min_slack(rows: &[QpRow], lo: [f64; 2], hi: [f64; 2]) -> Option<f64> {
 
 #[test]
 fn least_violation_matches_exact_enumeration() {
+    // The two stages at the default weight, where s comes first (the least violation itself); a lower
+    // weight trades s against |z| (weighted_first_stage_is_the_exact_minimum_of_its_objective).
     let mut rng = StdRng::seed_from_u64(21);
     let settings = SafetySettings::default();
     let (mut cases, mut worst_s, mut worst_obj) = (0, 0.0f64, 0.0f64);
@@ -1081,15 +1083,7 @@ fn least_violation_matches_exact_enumeration() {
         // 2-5 barrier-like rows with a slack coefficient (d_i in 0.15..0.6 m), 0-2 hard rows through the
         // box (tank-like or speed-like), a box like the layer's.
         let beta = 1.0;
-        let lo = [rng.random_range(-10.0..-0.1), rng.random_range(-3.4..-0.1)];
-        let hi = [rng.random_range(0.1..20.0), rng.random_range(0.1..50.0)];
-        let mut rows: Vec<QpRow> = (0..rng.random_range(2..=5))
-            .map(|_| QpRow { a: [rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0)], b: rng.random_range(-3.0..1.0), slack: rng.random_range(0.15..0.6) })
-            .collect();
-        for _ in 0..rng.random_range(0..=2) {
-            // hard rows satisfied at z = 0 (like the tank and the speed rows), so the problem stays feasible
-            rows.push(QpRow { a: [rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0)], b: rng.random_range(0.0..5.0), slack: 0.0 });
-        }
+        let (rows, lo, hi) = random_fallback_instance(&mut rng);
         let cap = rows.len();
         let mut plain = TieredQp::new(cap, beta, None, &settings.solver).unwrap_or_else(|e| panic!("{e}"));
         let mut slack = TieredQp::new(cap, beta, Some(settings.slack_weight), &settings.solver).unwrap_or_else(|e| panic!("{e}"));
@@ -1218,4 +1212,100 @@ fn recorded_names_equal_the_serialized_ones() {
     for f in [Fallback::None, Fallback::LeastViolation, Fallback::Hold, Fallback::Shutdown] {
         assert_eq!(serde_json::to_value(f).ok(), Some(serde_json::Value::from(f.as_str())));
     }
+}
+
+/// Random instances like least_violation_matches_exact_enumeration's: barrier-like rows with a slack
+/// coefficient, hard rows satisfied at z = 0, a box like the layer's.
+fn random_fallback_instance(rng: &mut StdRng) -> (Vec<QpRow>, [f64; 2], [f64; 2]) {
+    let lo = [rng.random_range(-10.0..-0.1), rng.random_range(-3.4..-0.1)];
+    let hi = [rng.random_range(0.1..20.0), rng.random_range(0.1..50.0)];
+    let mut rows: Vec<QpRow> = (0..rng.random_range(2..=5))
+        .map(|_| QpRow { a: [rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0)], b: rng.random_range(-3.0..1.0), slack: rng.random_range(0.15..0.6) })
+        .collect();
+    for _ in 0..rng.random_range(0..=2) {
+        rows.push(QpRow { a: [rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0)], b: rng.random_range(0.0..5.0), slack: 0.0 });
+    }
+    (rows, lo, hi)
+}
+
+/// min 1/2 (z0^2 + beta^2 z1^2) + w s^2 over the rows (a z - c s <= b), the box and 0 <= s, by enumerating
+/// every set of at most three active constraints (the optimum of a convex QP solves one of these
+/// equality-constrained problems): the least objective among the feasible solutions.
+fn exact_weighted_first_stage(rows: &[QpRow], lo: [f64; 2], hi: [f64; 2], beta: f64, w: f64) -> Option<([f64; 3], f64)> {
+    use nalgebra::{DMatrix, DVector};
+    let mut planes: Vec<([f64; 3], f64)> = rows.iter().map(|r| ([r.a[0], r.a[1], -r.slack], r.b)).collect();
+    planes.extend([
+        ([1.0, 0.0, 0.0], hi[0]),
+        ([-1.0, 0.0, 0.0], -lo[0]),
+        ([0.0, 1.0, 0.0], hi[1]),
+        ([0.0, -1.0, 0.0], -lo[1]),
+        ([0.0, 0.0, -1.0], 0.0),
+    ]);
+    let p = [1.0, beta * beta, 2.0 * w];
+    let f = |x: &[f64; 3]| 0.5 * (p[0] * x[0] * x[0] + p[1] * x[1] * x[1] + p[2] * x[2] * x[2]);
+    let feasible = |x: &[f64; 3]| planes.iter().all(|(a, b)| a[0] * x[0] + a[1] * x[1] + a[2] * x[2] - b <= 1e-9 * (1.0 + b.abs()));
+    let n = planes.len();
+    let mut subsets: Vec<Vec<usize>> = vec![vec![]];
+    for i in 0..n {
+        subsets.push(vec![i]);
+        for j in i + 1..n {
+            subsets.push(vec![i, j]);
+            for k in j + 1..n {
+                subsets.push(vec![i, j, k]);
+            }
+        }
+    }
+    let mut best: Option<([f64; 3], f64)> = None;
+    for set in subsets {
+        let m = set.len();
+        let mut kkt = DMatrix::<f64>::zeros(3 + m, 3 + m);
+        let mut rhs = DVector::<f64>::zeros(3 + m);
+        for d in 0..3 {
+            kkt[(d, d)] = p[d];
+        }
+        for (r, &c) in set.iter().enumerate() {
+            for d in 0..3 {
+                kkt[(3 + r, d)] = planes[c].0[d];
+                kkt[(d, 3 + r)] = planes[c].0[d];
+            }
+            rhs[3 + r] = planes[c].1;
+        }
+        let Some(sol) = kkt.lu().solve(&rhs) else { continue };
+        let x = [sol[0], sol[1], sol[2]];
+        if x.iter().all(|v| v.is_finite()) && feasible(&x) && best.is_none_or(|(_, fb)| f(&x) < fb) {
+            best = Some((x, f(&x)));
+        }
+    }
+    best
+}
+
+#[test]
+fn weighted_first_stage_is_the_exact_minimum_of_its_objective() {
+    // A low slack_weight (100, docs/soundness.md) is a trade-off, not "s first": the first stage must be the
+    // exact minimiser of 1/2 |W_z z|^2 + w s^2 over its polyhedron, checked by active-set enumeration.
+    let settings = SafetySettings { slack_weight: 100.0, ..SafetySettings::default() };
+    let (beta, w) = (1.0, settings.slack_weight);
+    let mut rng = StdRng::seed_from_u64(22);
+    let (mut cases, mut worst, mut traded) = (0, 0.0f64, 0);
+    for case in 0..1500 {
+        let (rows, lo, hi) = random_fallback_instance(&mut rng);
+        let cap = rows.len();
+        let mut plain = TieredQp::new(cap, beta, None, &settings.solver).unwrap_or_else(|e| panic!("{e}"));
+        let mut slack = TieredQp::new(cap, beta, Some(w), &settings.solver).unwrap_or_else(|e| panic!("{e}"));
+        let mut scratch = Vec::with_capacity(cap);
+        let Some((x_star, f_star)) = exact_weighted_first_stage(&rows, lo, hi, beta, w) else { continue };
+        let lv = least_violation(&mut plain, &mut slack, &rows, &mut scratch, lo, hi);
+        assert!(lv.first.accepted(), "case {case}: {:?}", lv.first.status);
+        let (z, s) = (lv.first.z, lv.first.s);
+        let f = 0.5 * (z[0] * z[0] + beta * beta * z[1] * z[1]) + w * s * s;
+        worst = worst.max((f - f_star) / f_star.max(1.0));
+        assert!(f <= f_star + 1e-6 * f_star.max(1.0), "case {case}: objective {f} above the exact {f_star} at {x_star:?}");
+        if let Some(s_min) = exact_min_slack(&rows, lo, hi) {
+            traded += usize::from(s > s_min + 1e-3);
+        }
+        cases += 1;
+    }
+    println!("weighted first stage: {cases} instances, worst objective excess {worst:.2e}, {traded} trade s for |z|");
+    assert!(cases > 1000);
+    assert!(traded > 100, "the weight trades nothing: the test says little ({traded})");
 }
