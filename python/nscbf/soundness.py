@@ -15,7 +15,9 @@ Episodes are paired by index; a pair counts only when both variants ran without 
   (stiffness_restore_s <= 2, where the folder has it) in the episodes where that row was at least 2 s
   before the end;
 - main task: ns_qp's deviation against no_qp <= 2 mm and 0.02 rad; above 5 mm, and of those flagged with
-  a cause (main_task_flag, where the folder has it).
+  a cause (main_task_flag, where the folder has it); and among the contact-free episodes where neither
+  run's joint speed guard acted (speed_guard_ticks, where the folder has it), i.e. where the task stayed
+  within the Panda's joint speed.
 """
 
 from __future__ import annotations
@@ -53,9 +55,14 @@ def _pct(k: int, n: int) -> str:
     return f"{k} / {n} ({100 * k / n:.1f} %)" if n else "–"
 
 
+def _partner(p: list[tuple[dict[str, Any], dict[str, Any]]], a: dict[str, Any]) -> dict[str, Any]:
+    """a's no_qp row."""
+    return next(b for x, b in p if x is a)
+
+
 def _contact_in(p: list[tuple[dict[str, Any], dict[str, Any]]], a: dict[str, Any]) -> bool:
     """Whether a's no_qp partner had a head contact."""
-    return any(x is a and bool(b.get("contacts")) for x, b in p)
+    return bool(_partner(p, a).get("contacts"))
 
 
 def criteria(folder: Path) -> dict[str, str]:
@@ -99,6 +106,12 @@ def criteria(folder: Path) -> dict[str, str]:
         for a in big:
             causes[str(a.get("main_task_flag"))] = causes.get(str(a.get("main_task_flag")), 0) + 1
         out["  of which flagged, by cause"] = ", ".join(f"{k}: {v}" for k, v in sorted(causes.items())) or "–"
+    if p and "speed_guard_ticks" in p[0][0]:
+        # the task within the Panda's joint speed: neither run's speed guard had to give the task up
+        unguarded = [(m, r) for m, r, a in dev if not a.get("contacts") and not _contact_in(p, a)
+                     and not a.get("speed_guard_ticks") and not _partner(p, a).get("speed_guard_ticks")]
+        out["ns_qp: deviation <= 2 mm and 0.02 rad, without contact and without the speed guard in either run"] = _pct(
+            sum(m <= 0.002 and r <= 0.02 for m, r in unguarded), len(unguarded))
     hs = sorted(_num(a, "h_min") for a, _ in p)
     hn = sorted(_num(b, "h_min") for _, b in p)
     if n:
