@@ -1040,7 +1040,9 @@ fn solve3(m: [[f64; 3]; 3], b: [f64; 3]) -> Option<[f64; 3]> {
 
 /// Exact min s over {a_i z - c_i s <= b_i, lo <= z <= hi, s >= 0} by enumerating every vertex of the
 /// 3-D polyhedron (triples of active planes). None: infeasible.
-fn exact_min_slack(rows: &[QpRow], lo: [f64; 2], hi: [f64; 2]) -> Option<f64> {
+/// The fallback's first-stage polyhedron in (z0, z1, s) as planes a x <= b: the rows (a z - c s <= b), the
+/// box and s >= 0.
+fn slack_polyhedron(rows: &[QpRow], lo: [f64; 2], hi: [f64; 2]) -> Vec<([f64; 3], f64)> {
     let mut planes: Vec<([f64; 3], f64)> = rows.iter().map(|r| ([r.a[0], r.a[1], -r.slack], r.b)).collect();
     planes.extend([
         ([1.0, 0.0, 0.0], hi[0]),
@@ -1049,6 +1051,11 @@ fn exact_min_slack(rows: &[QpRow], lo: [f64; 2], hi: [f64; 2]) -> Option<f64> {
         ([0.0, -1.0, 0.0], -lo[1]),
         ([0.0, 0.0, -1.0], 0.0),
     ]);
+    planes
+}
+
+fn exact_min_slack(rows: &[QpRow], lo: [f64; 2], hi: [f64; 2]) -> Option<f64> {
+    let planes = slack_polyhedron(rows, lo, hi);
     let feasible = |x: [f64; 3]| {
         planes.iter().all(|(a, b)| {
             let n = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt().max(1e-300);
@@ -1233,14 +1240,7 @@ fn random_fallback_instance(rng: &mut StdRng) -> (Vec<QpRow>, [f64; 2], [f64; 2]
 /// equality-constrained problems): the least objective among the feasible solutions.
 fn exact_weighted_first_stage(rows: &[QpRow], lo: [f64; 2], hi: [f64; 2], beta: f64, w: f64) -> Option<([f64; 3], f64)> {
     use nalgebra::{DMatrix, DVector};
-    let mut planes: Vec<([f64; 3], f64)> = rows.iter().map(|r| ([r.a[0], r.a[1], -r.slack], r.b)).collect();
-    planes.extend([
-        ([1.0, 0.0, 0.0], hi[0]),
-        ([-1.0, 0.0, 0.0], -lo[0]),
-        ([0.0, 1.0, 0.0], hi[1]),
-        ([0.0, -1.0, 0.0], -lo[1]),
-        ([0.0, 0.0, -1.0], 0.0),
-    ]);
+    let planes = slack_polyhedron(rows, lo, hi);
     let p = [1.0, beta * beta, 2.0 * w];
     let f = |x: &[f64; 3]| 0.5 * (p[0] * x[0] * x[0] + p[1] * x[1] * x[1] + p[2] * x[2] * x[2]);
     let feasible = |x: &[f64; 3]| planes.iter().all(|(a, b)| a[0] * x[0] + a[1] * x[1] + a[2] * x[2] - b <= 1e-9 * (1.0 + b.abs()));
