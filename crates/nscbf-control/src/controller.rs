@@ -208,7 +208,7 @@ impl Controller {
             None
         };
         if let (true, Some(ts)) = (settings.task_feedforward(), &task_space) {
-            tau_task += task_feedforward_torque(data, ts, qd, &r.acceleration(), ns.manipulability);
+            tau_task += task_feedforward_torque(data, ts, &r.acceleration(), ns.manipulability);
         }
         if let (true, Some(ts)) = (settings.coriolis_decoupling(), &task_space) {
             // solver_data is free again once q_D is solved.
@@ -255,7 +255,7 @@ impl Controller {
         let tau_ext = self.observer.estimate(&data.mass, qd);
         let guarded = self
             .speed_guard
-            .map(|g| g.apply(&(tau_motion + tau_ext), qd, &data.mass, &mass_inv, &(data.coriolis * qd)))
+            .map(|g| g.apply(&(tau_motion + tau_ext), qd, &data.mass, &mass_inv, &data.coriolis_qd))
             .unwrap_or(Guarded { correction: Vec7::zeros(), guarded: 0 });
         let limited = self.limiter.apply(&(tau_motion + guarded.correction + data.gravity));
         finite_computed("commanded torque", limited.tau.as_slice(), t)?;

@@ -133,12 +133,12 @@ fn feedforward_fade(manipulability: f64) -> f64 {
 /// null space does (the safety layer's yielding) no longer reaches the tip through Lambda(q) and the
 /// velocity terms. Not inertia shaping: the error still has the robot's own inertia. At rank loss (no
 /// [`TaskSpace`]) the controller does not call it; zero when anything is non-finite: (14) alone remains.
-pub fn task_feedforward_torque(data: &RobotData, task: &TaskSpace, qd: &Vec7, ref_accel: &Vector6<f64>, manipulability: f64) -> Vec7 {
+pub fn task_feedforward_torque(data: &RobotData, task: &TaskSpace, ref_accel: &Vector6<f64>, manipulability: f64) -> Vec7 {
     let fade = feedforward_fade(manipulability);
     if fade == 0.0 {
         return Vec7::zeros();
     }
-    let accel = ref_accel - data.jdot_qd + task.j_minv * (data.coriolis * qd);
+    let accel = ref_accel - data.jdot_qd + task.j_minv * data.coriolis_qd;
     let tau = data.jacobian.transpose() * task.lambda_inv.solve(&accel) * fade;
     if tau.iter().all(|x| x.is_finite()) {
         tau
@@ -317,11 +317,11 @@ mod tests {
             if manip < FEEDFORWARD_FADE.1 {
                 faded += 1;
                 // faded out near a singularity: nothing at all below the lower end
-                let tau = task_feedforward_torque(&data, &TaskSpace::new(&data.jacobian, &m_inv).unwrap(), &qd, &a_d, manip);
+                let tau = task_feedforward_torque(&data, &TaskSpace::new(&data.jacobian, &m_inv).unwrap(), &a_d, manip);
                 assert!(manip > FEEDFORWARD_FADE.0 || tau == Vec7::zeros());
                 continue;
             }
-            let tau_ff = task_feedforward_torque(&data, &TaskSpace::new(&data.jacobian, &m_inv).unwrap(), &qd, &a_d, manip);
+            let tau_ff = task_feedforward_torque(&data, &TaskSpace::new(&data.jacobian, &m_inv).unwrap(), &a_d, manip);
             let bias = model.inverse_dynamics(&mut scratch, &q, &qd, &Vec7::zeros()); // C qd + g
             let g = model.inverse_dynamics(&mut scratch, &q, &Vec7::zeros(), &Vec7::zeros());
             let qdd = m_inv * (tau_ff + g - bias);

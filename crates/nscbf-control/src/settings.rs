@@ -410,10 +410,12 @@ impl ControllerSettingsBuilder {
         self.inner.task_feedforward = on;
         self
     }
-    /// Default true: the commanded torque is corrected so that no joint's model acceleration drives its
-    /// speed past `speed_guard_fraction` qd_max ([`crate::limits::JointSpeedGuard`]), whatever the nominal
-    /// law, the QP or the fallback ask for. Near a singular posture the Cartesian impedance (14) demands
-    /// joint speed without bound (docs/soundness.md), and a real Panda answers a speed violation with a reflex stop. False leaves the torque as the laws give it.
+    /// Default true: the commanded torque is corrected so that no joint's predicted acceleration (the
+    /// momentum observer's external torque included) drives its speed past `speed_guard_fraction` qd_max
+    /// ([`crate::limits::JointSpeedGuard`]), whatever the nominal law, the QP or the fallback ask for.
+    /// Near a singular posture the Cartesian impedance (14) demands joint speed without bound
+    /// (docs/soundness.md), and a real Panda answers a speed violation with a reflex stop. False leaves
+    /// the torque as the laws give it.
     pub fn speed_guard(mut self, on: bool) -> Self {
         self.inner.speed_guard = on;
         self

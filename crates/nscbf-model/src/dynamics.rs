@@ -79,6 +79,7 @@ impl RobotModel {
             // RNEA at qd = qdd = 0: every body accelerates with -g, the backward pass sums Ic_j (-g).
             d.gravity[j] = d.motion[j].dot(&(composite[j] * g0));
         }
+        d.coriolis_qd = d.coriolis * qd;
         d.jdot_qd = self.frame_jdot_qd(d, self.tip);
     }
 

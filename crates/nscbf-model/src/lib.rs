@@ -114,6 +114,9 @@ pub struct RobotData {
     pub mass: Mat7,
     /// Coriolis matrix C(q, qd), Christoffel form: dM/dt - 2C is skew-symmetric (update).
     pub coriolis: Mat7,
+    /// C qd, the Coriolis and centrifugal torque at (q, qd), formed once (update): the controller's laws,
+    /// rows and guard all need it.
+    pub coriolis_qd: Vec7,
     /// Gravity torque G(q), so that tau = M qdd + C qd + G (update).
     pub gravity: Vec7,
     /// Per joint: motion subspace `[z; o x z]` in world coordinates (update_kinematics).
@@ -138,6 +141,7 @@ impl RobotData {
             jdot_qd: Vector6::zeros(),
             mass: Mat7::identity(),
             coriolis: Mat7::zeros(),
+            coriolis_qd: Vec7::zeros(),
             gravity: Vec7::zeros(),
             motion: [Vector6::zeros(); NV],
             velocity: [Vector6::zeros(); NV],

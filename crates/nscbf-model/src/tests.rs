@@ -241,6 +241,7 @@ fn coriolis_is_consistent_with_rnea_and_skew_symmetric() {
         assert!((d.gravity - g).amax() < 1e-12 * (1.0 + g.amax()));
         let bias = m.inverse_dynamics(&mut scratch, &q, &qd, &Vec7::zeros()) - g;
         assert!((d.coriolis * qd - bias).amax() < 1e-10 * (1.0 + bias.amax()));
+        assert!((d.coriolis_qd - bias).amax() < 1e-10 * (1.0 + bias.amax()));
         // RNEA with qdd recovers M column by column.
         let e3 = Vec7::from_fn(|i, _| if i == 3 { 1.0 } else { 0.0 });
         let col = m.inverse_dynamics(&mut scratch, &q, &Vec7::zeros(), &e3) - g;

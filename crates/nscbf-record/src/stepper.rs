@@ -145,6 +145,7 @@ pub struct EpisodeSeries {
     pub torque_saturated: Vec<bool>,
     /// Some joint clamped by the rate limit.
     pub rate_limited: Vec<bool>,
+    /// Some joint's acceleration clamped by the joint speed guard.
     pub speed_guarded: Vec<bool>,
     /// Nominal null-space stiffness.
     pub k_n: Vec<f64>,

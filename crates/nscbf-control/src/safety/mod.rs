@@ -386,7 +386,7 @@ impl SafetyLayer {
     /// returns how many were skipped. The directions it remembers are kept only by `commit`.
     pub fn evaluate_barriers(&mut self, input: &BarrierInput<'_>) -> usize {
         self.rows.clear();
-        let minv_c_qd = input.mass_inv * (input.data.coriolis * input.qd);
+        let minv_c_qd = input.mass_inv * input.data.coriolis_qd;
         self.bodies.update(input.model, input.data, input.qd, input.mass_inv, &minv_c_qd);
         let ctx = RowContext {
             n_t: input.n_t,
@@ -533,7 +533,7 @@ impl SafetyLayer {
         if !(input.m_n > 0.0) {
             return 0;
         }
-        let a_nom = b.mass_inv * (b.u_nominal - b.data.coriolis * b.qd);
+        let a_nom = b.mass_inv * (b.u_nominal - b.data.coriolis_qd);
         let qd_max = b.model.qd_max();
         let mut kept = 0;
         // Rows 0..7: joint i, speed qd_i, its nominal acceleration a_nom_i, gain Z_i / M_N. Row 7: the
