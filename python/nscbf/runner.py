@@ -212,10 +212,8 @@ class TipPathFile:
         self.f = f  # a binary file open for reading and writing (a TemporaryFile)
 
     def write(self, chunk: dict[str, np.ndarray]) -> None:
-        n = len(chunk["t"])
         block = np.column_stack([chunk["t"], chunk["tip_position"], chunk["tip_quat"], chunk["contacts"],
-                                 chunk.get("manipulability", np.full(n, np.nan)),
-                                 chunk.get("speed_guarded", np.zeros(n))])
+                                 chunk["manipulability"], chunk["speed_guarded"]])
         self.f.seek(0, os.SEEK_END)
         self.f.write(block.astype("<f8").tobytes())
 
