@@ -519,6 +519,10 @@ mod tests {
         assert_eq!(err(r#"{"nullspace_stiffness": 1e308}"#).key, "nullspace_stiffness");
         assert_eq!(err(r#"{"cartesian_stiffness": [1e7, 1, 1, 1, 1, 1]}"#).key, "cartesian_stiffness[0]");
         assert_eq!(err(r#"{"torque_rate_limit": 1e300}"#).key, "torque_rate_limit");
+        assert_eq!(err(r#"{"speed_guard_fraction": 1.2}"#).key, "speed_guard_fraction");
+        assert_eq!(err(r#"{"speed_guard_fraction": 0}"#).key, "speed_guard_fraction");
+        assert_eq!(err(r#"{"speed_guard_rate": -1}"#).key, "speed_guard_rate");
+        assert_eq!(err(r#"{"speed_guard": "on"}"#).key, "speed_guard");
     }
 
     #[test]
