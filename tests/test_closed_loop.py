@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nscbf import runner
+from nscbf import _native, runner
 from nscbf import scenario as scn
 from nscbf.metrics import quat_angle
 
@@ -206,9 +206,9 @@ def test_fast_null_space_at_small_inertia_stays_stable(tmp_path) -> None:
     d_applied, m_n = rec["/safety"]["d_applied"], rec["/controller"]["m_n"]
     n = min(len(d_applied), len(m_n))
     assert np.min(m_n[:n]) < 0.03  # the case the bounds are for
-    # m_n and d_applied are plot signals, recorded with 10 mantissa bits (relative error < 2^-11 each,
-    # docs/recording.md)
-    assert np.all(d_applied[:n] * sc.dt / m_n[:n] <= limit * (1 + 2.0 ** -9))
+    # m_n and d_applied are plot signals, recorded with PLOT_MANTISSA_BITS mantissa bits (relative error
+    # < 2^-(bits + 1) each, docs/recording.md): their ratio is off by at most about twice that
+    assert np.all(d_applied[:n] * sc.dt / m_n[:n] <= limit * (1 + 2.0 ** -(_native.PLOT_MANTISSA_BITS - 1)))
     assert res.metrics["qp_infeasible_ticks"] > 0  # the fallback is exercised too
     assert res.metrics["qd_limit_ratio_max"] < 1.0
     assert res.metrics["torque_saturation_ticks"] == 0

@@ -20,6 +20,7 @@ from mcap.stream_reader import StreamReader
 from mcap_protobuf.decoder import DecoderFactory
 
 import nscbf
+from nscbf import _native
 from nscbf.recording import read_recording
 
 import foxglove_rules
@@ -252,12 +253,16 @@ def test_messages_carry_what_the_controller_computed(episode, model):
     topics = read_all(path)
     links = [c["link"] for c in model.capsules()]
 
-    def f32(v):  # plot-only fields: single precision rounded to 10 mantissa bits, to nearest (docs/recording.md)
+    kept = _native.PLOT_MANTISSA_BITS
+    drop = 23 - kept
+
+    def f32(v):  # plot-only fields: single precision rounded to `kept` mantissa bits, to nearest (docs/recording.md)
         bits = np.asarray(v, dtype=np.float32).view(np.uint32)
-        out = ((bits + np.uint32(1 << 12)) & ~np.uint32((1 << 13) - 1)).view(np.float32)
+        out = ((bits + np.uint32(1 << (drop - 1))) & ~np.uint32((1 << drop) - 1)).view(np.float32)
         return float(out) if out.ndim == 0 else out
 
-    assert f32(1.0 + 2.0 ** -11) == 1.0 + 2.0 ** -10 and f32(1.0 + 2.0 ** -12) == 1.0  # the rule itself
+    # the rule itself: a tie rounds up, anything below it down
+    assert f32(1.0 + 2.0 ** -(kept + 1)) == 1.0 + 2.0 ** -kept and f32(1.0 + 2.0 ** -(kept + 2)) == 1.0
 
     for k in range(TICKS):
         js = topics["/joint_states"][k][3]

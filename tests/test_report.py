@@ -15,7 +15,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from test_readback import cut_in_the_middle, short_scenario
 
 import nscbf
-from nscbf import runner
+from nscbf import _native, runner
 from nscbf.metrics import json_ready
 from nscbf.report import (PAPER, add_report_parser, distances_figure, fig3_figure, fig4_figure,
                           load_episode, report)
@@ -132,8 +132,9 @@ def test_fig4_plots_q_minus_q_mid_of_each_variant(recordings) -> None:
         assert np.array_equal(line.get_xdata(), raw(res.mcap_path, "/truth", "t"))
         assert np.allclose(line.get_ydata(), y, rtol=0, atol=1e-12)
         # the controller's own |q - q_mid| agrees (the sensor is exact; it is recorded at plotting precision,
-        # 10 mantissa bits: relative error <= 2^-11)
-        assert np.allclose(line.get_ydata(), raw(res.mcap_path, "/controller", "q_mid_dist"), rtol=2.0 ** -11,
+        # PLOT_MANTISSA_BITS mantissa bits: relative error <= 2^-(bits + 1))
+        assert np.allclose(line.get_ydata(), raw(res.mcap_path, "/controller", "q_mid_dist"),
+                           rtol=2.0 ** -(_native.PLOT_MANTISSA_BITS + 1),
                            atol=1e-9)
         assert line.get_label().endswith(f"({v})")
 

@@ -14,11 +14,13 @@ from typing_extensions import Self, final
 
 _F64 = NDArray[np.float64]
 
-__all__ = ["__version__", "ModelError", "RobotModel", "Controller", "null_space", "solve_q_desired",
+__all__ = ["__version__", "PLOT_MANTISSA_BITS", "ModelError", "RobotModel", "Controller", "null_space", "solve_q_desired",
            "capsule_distances", "barrier_rows_at", "barrier_rows", "solve_qp_instance", "Recorder",
            "EpisodeStepper", "GroundTruth"]
 
 __version__: str
+#: Mantissa bits (of float32's 23) that a recording's plot-only floats keep, rounded to nearest.
+PLOT_MANTISSA_BITS: int
 
 class ModelError(ValueError):
     """A URDF that cannot be loaded or fails validation; the message names the file and the link/joint."""

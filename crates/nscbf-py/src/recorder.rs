@@ -266,5 +266,7 @@ impl PyRecorder {
 }
 
 pub(crate) fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    // What a reader needs to know of the plot-only floats' precision (docs/recording.md).
+    m.add("PLOT_MANTISSA_BITS", nscbf_record::PLOT_MANTISSA_BITS)?;
     m.add_class::<PyRecorder>()
 }

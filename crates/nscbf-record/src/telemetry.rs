@@ -9,11 +9,11 @@ use nscbf_control::{NominalTelemetry, Obstacle};
 
 use crate::proto;
 
-/// Mantissa bits a plot-only signal keeps (of f32's 23): a relative error below 2^-11 = 4.9e-4, under
-/// half a pixel of a 1000-pixel plot whose axis reaches the value (three significant digits), and zero
-/// low bits that zstd stores almost for free (docs/recording.md, Size). Metric inputs are never rounded:
-/// they are doubles, written exactly.
-pub const PLOT_MANTISSA_BITS: u32 = 10;
+/// Mantissa bits a plot-only signal keeps (of f32's 23): a relative error below 2^-8 = 3.9e-3 (at most
+/// four pixels of a 1000-pixel plot whose axis reaches the value), and zero low bits that zstd stores
+/// almost for free: what brings join_boxes under 0.5 MB per simulated second (docs/recording.md, Size).
+/// Metric inputs are never rounded: they are doubles, written exactly.
+pub const PLOT_MANTISSA_BITS: u32 = 7;
 
 /// `x` as a plot-only single: rounded to nearest with [`PLOT_MANTISSA_BITS`] mantissa bits (ties away
 /// from zero); NaN, infinities and values whose rounding would overflow f32 keep their f32 value.
