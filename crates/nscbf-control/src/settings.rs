@@ -522,6 +522,8 @@ mod tests {
         assert_eq!(err(r#"{"speed_guard_fraction": 1.2}"#).key, "speed_guard_fraction");
         assert_eq!(err(r#"{"speed_guard_fraction": 0}"#).key, "speed_guard_fraction");
         assert_eq!(err(r#"{"speed_guard_rate": -1}"#).key, "speed_guard_rate");
+        assert_eq!(err(r#"{"safety": {"fallback_min_gain": 1.5}}"#).key, "safety.fallback_min_gain");
+        assert_eq!(err(r#"{"safety": {"fallback_min_gain": -0.1}}"#).key, "safety.fallback_min_gain");
         assert_eq!(err(r#"{"speed_guard": "on"}"#).key, "speed_guard");
     }
 

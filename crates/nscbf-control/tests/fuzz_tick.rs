@@ -122,7 +122,7 @@ const FLOAT_KEYS: &[&str] = &[
     "safety.a_br", "safety.gamma", "safety.omega", "safety.margin", "safety.obstacle_accel_bound",
     "safety.sqrt_floor", "safety.activation_h", "safety.activation_distance", "safety.alpha_fraction",
     "safety.k_c", "safety.eps_k", "safety.eps_d", "safety.k_max", "safety.d_max", "safety.damping_step_limit",
-    "safety.z_rate_share", "safety.beta", "safety.slack_weight", "safety.tank.initial", "safety.tank.delta",
+    "safety.z_rate_share", "safety.beta", "safety.slack_weight", "safety.fallback_min_gain", "safety.tank.initial", "safety.tank.delta",
     "safety.tank.max", "q_desired.tolerance", "q_desired.step_limit",
 ];
 

@@ -608,7 +608,10 @@ impl SafetyLayer {
     /// tick's z is held (inside this tick's box; `repair` keeps the tank).
     fn least_violation(&mut self, bounds: &Bounds, out: &mut Outcome) {
         let (lo, hi) = (bounds.lo, bounds.hi);
-        let lv = least_violation(&mut self.qp, &mut self.slack_qp, &self.qp_rows, &mut self.relaxed_rows, lo, hi);
+        // nominal: no variation, as far as this tick's box allows
+        let z_nominal = [0.0_f64.clamp(lo[0], hi[0].max(lo[0])), 0.0_f64.clamp(lo[1], hi[1].max(lo[1]))];
+        let (qp_rows, min_gain) = (&self.qp_rows, self.settings.fallback_min_gain);
+        let lv = least_violation(&mut self.qp, &mut self.slack_qp, qp_rows, &mut self.relaxed_rows, lo, hi, z_nominal, min_gain);
         out.slack_status = QpStatus::of(&lv.first);
         for sol in [&lv.first, &lv.second] {
             out.iterations += sol.iterations;
@@ -732,10 +735,30 @@ impl SafetyLayer {
     }
 }
 
-/// The slack the second stage relaxes the rows by: a hair above the first stage's s, so that the relaxed
-/// problem is feasible although the first stage's s is exact only to the solver's tolerance.
+/// The slack the second stage relaxes the rows by: a hair above `s`, so that the relaxed problem is
+/// feasible although the first stage's s is exact only to the solver's tolerance.
 pub fn relaxed_slack(s: f64) -> f64 {
     s.max(0.0) * (1.0 + 1e-4) + 1e-6
+}
+
+/// The violation the second stage accepts: s* where the DoF can remove at least `min_gain` of the nominal
+/// z's worst violation s_0, s_0 where it can remove nothing, linear in the share between (see
+/// `SafetySettings::fallback_min_gain`).
+pub fn accepted_violation(s_star: f64, s_nominal: f64, min_gain: f64) -> f64 {
+    if !(min_gain > 0.0 && s_nominal > s_star && s_nominal > 0.0) {
+        return s_star;
+    }
+    let share = (s_nominal - s_star) / s_nominal;
+    s_star + (s_nominal - s_star) * (1.0 - share / min_gain).clamp(0.0, 1.0)
+}
+
+/// The worst violation max_i (a_i z - b_i) / c_i of the rows with a slack coefficient c_i > 0 at `z`
+/// (-inf when there are none).
+pub fn worst_violation(rows: &[QpRow], z: [f64; 2]) -> f64 {
+    rows.iter()
+        .filter(|r| r.slack > 0.0)
+        .map(|r| (r.a[0] * z[0] + r.a[1] * z[1] - r.b) / r.slack)
+        .fold(f64::NEG_INFINITY, f64::max)
 }
 
 /// The two stages of the least-violation fallback and the z they give (None: the first stage failed).
@@ -751,9 +774,11 @@ pub struct LeastViolation {
 
 /// The least worst violation of the rows that carry a slack coefficient c_i (the barrier rows, c_i = d_i:
 /// s is in m/s^2 of dh/dt), every other row and the box hard: first min s (the slack instance, its weight
-/// large), then the usual objective among the z that violate no row by more than that s. It never brakes a
-/// null-space motion that raises h: braking would only lower dh/dt, i.e. raise s. `scratch` holds the
-/// relaxed rows (capacity >= rows.len(), so nothing allocates).
+/// large), then the usual objective among the z that violate no row by more than that s, or, where the
+/// DoF can remove less than `min_gain` of the worst violation at the nominal `z_nominal`, by more than
+/// [`accepted_violation`]. The plain least violation never brakes a null-space motion that raises h:
+/// braking would only lower dh/dt, i.e. raise s; the wider band only moves z toward nominal. `scratch`
+/// holds the relaxed rows (capacity >= rows.len(), so nothing allocates).
 pub fn least_violation(
     plain: &mut TieredQp,
     slack: &mut TieredQp,
@@ -761,13 +786,15 @@ pub fn least_violation(
     scratch: &mut Vec<QpRow>,
     lo: [f64; 2],
     hi: [f64; 2],
+    z_nominal: [f64; 2],
+    min_gain: f64,
 ) -> LeastViolation {
     let first = slack.solve(rows, lo, hi);
     let unsolved = QpSolution::without_solve(clarabel::solver::SolverStatus::Unsolved, false);
     if !first.accepted() {
         return LeastViolation { first, second: unsolved, z: None };
     }
-    let s = relaxed_slack(first.s);
+    let s = relaxed_slack(accepted_violation(first.s, worst_violation(rows, z_nominal), min_gain));
     scratch.clear();
     scratch.extend(rows.iter().map(|r| QpRow { a: r.a, b: r.b + r.slack * s, slack: 0.0 }));
     let second = plain.solve(scratch, lo, hi);

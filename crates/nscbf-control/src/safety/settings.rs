@@ -146,6 +146,16 @@ pub struct SafetySettings {
     /// change of k and d (at 100 a violation of 0.1 m/s^2 costs what a change of 1.4 Nm/rad does): fewer
     /// assembly_cell episodes end worse than no_qp, but stress_forearm loses its h_min >= 0 (docs/soundness.md).
     pub slack_weight: f64,
+    /// The share of the worst barrier violation that the null-space DoF must be able to remove this tick
+    /// for `least_violation` to spend it in full, in [0, 1]. With s_0 the worst violation at the nominal z
+    /// (z = 0 inside this tick's box) and s* the least, the share is r = (s_0 - s*) / s_0; the second stage
+    /// then accepts a violation up to s* + (s_0 - s*) max(0, 1 - r / fallback_min_gain) and takes the z
+    /// nearest nominal among those. Where one DoF buys little (a shoulder row, a deep lean-in), k and d so
+    /// stay near nominal instead of being driven to their bounds for a sliver of dh/dt, which one tick at a
+    /// time can leave a worse state later; where it buys much, the fallback is the plain least violation.
+    /// 0 (the default): always the plain least violation. 0.2 halves the assembly_cell episodes where ns_qp
+    /// ends worse than no_qp but lowers ns_qp's h_min in a third of the others (docs/soundness.md).
+    pub fallback_min_gain: f64,
     /// Clarabel's limits and tolerances.
     pub solver: QpSolverSettings,
 }
@@ -180,10 +190,14 @@ impl Default for SafetySettings {
             beta: 1.0,
             infeasible: InfeasiblePolicy::LeastViolation,
             slack_weight: 1e4,
+            fallback_min_gain: FALLBACK_MIN_GAIN,
             solver: QpSolverSettings::default(),
         }
     }
 }
+
+/// The default `fallback_min_gain`: the plain least violation (docs/soundness.md, "Tried").
+pub const FALLBACK_MIN_GAIN: f64 = 0.0;
 
 fn positive(key: &str, v: f64) -> Result<(), SettingsError> {
     if v > 0.0 && v.is_finite() {
@@ -252,6 +266,9 @@ impl SafetySettings {
         positive("nullspace_speed_limit", self.nullspace_speed_limit)?;
         positive("beta", self.beta)?;
         positive("slack_weight", self.slack_weight)?;
+        if !(0.0..=1.0).contains(&self.fallback_min_gain) {
+            return Err(SettingsError::new("fallback_min_gain", format!("must be in [0, 1], got {}", self.fallback_min_gain)));
+        }
         self.solver.validate()
     }
 }

@@ -1082,47 +1082,79 @@ fn exact_min_slack(rows: &[QpRow], lo: [f64; 2], hi: [f64; 2]) -> Option<f64> {
 #[test]
 fn least_violation_matches_exact_enumeration() {
     // The two stages at the default weight, where s comes first (the least violation itself); a lower
-    // weight trades s against |z| (weighted_first_stage_is_the_exact_minimum_of_its_objective).
-    let mut rng = StdRng::seed_from_u64(21);
+    // weight trades s against |z| (weighted_first_stage_is_the_exact_minimum_of_its_objective). The second
+    // stage at fallback_min_gain 0 (the default) and 0.2 (docs/soundness.md): the least-cost z among those
+    // within the accepted violation, which lies between s and the nominal z's worst violation.
     let settings = SafetySettings::default();
-    let (mut cases, mut worst_s, mut worst_obj) = (0, 0.0f64, 0.0f64);
-    for case in 0..1500 {
-        // 2-5 barrier-like rows with a slack coefficient (d_i in 0.15..0.6 m), 0-2 hard rows through the
-        // box (tank-like or speed-like), a box like the layer's.
-        let beta = 1.0;
-        let (rows, lo, hi) = random_fallback_instance(&mut rng);
-        let cap = rows.len();
-        let mut plain = TieredQp::new(cap, beta, None, &settings.solver).unwrap_or_else(|e| panic!("{e}"));
-        let mut slack = TieredQp::new(cap, beta, Some(settings.slack_weight), &settings.solver).unwrap_or_else(|e| panic!("{e}"));
-        let mut scratch = Vec::with_capacity(cap);
-        let Some(s_exact) = exact_min_slack(&rows, lo, hi) else { continue };
-        let lv = least_violation(&mut plain, &mut slack, &rows, &mut scratch, lo, hi);
-        let z = lv.z.unwrap_or_else(|| panic!("case {case}: first stage failed: {:?}", lv.first.status));
-        cases += 1;
-        // s is the least worst violation up to the weighting's trade-off, never below it.
-        let s = lv.first.s;
-        assert!(s >= s_exact - 1e-6, "case {case}: s {s} below the exact minimum {s_exact}");
-        worst_s = worst_s.max((s - s_exact) / (1.0 + s_exact));
-        // z violates no slack row by more than s (beyond solver tolerance), no hard row, no box edge.
-        assert!(lv.second.accepted(), "case {case}: the relaxed plain QP must be feasible: {:?}", lv.second.status);
-        let s_relaxed = relaxed_slack(s);
-        for r in &rows {
-            let v = r.a[0] * z[0] + r.a[1] * z[1] - r.b - r.slack * s_relaxed;
-            assert!(v <= 1e-6 * (1.0 + r.b.abs()), "case {case}: row {r:?} violated by {v} at z {z:?}");
+    for min_gain in [settings.fallback_min_gain, 0.2] {
+        let mut rng = StdRng::seed_from_u64(21);
+        let (mut cases, mut worst_s, mut worst_obj, mut nearer) = (0, 0.0f64, 0.0f64, 0);
+        for case in 0..1500 {
+            // 2-5 barrier-like rows with a slack coefficient (d_i in 0.15..0.6 m), 0-2 hard rows through the
+            // box (tank-like or speed-like), a box like the layer's.
+            let beta = 1.0;
+            let (rows, lo, hi) = random_fallback_instance(&mut rng);
+            let cap = rows.len();
+            let mut plain = TieredQp::new(cap, beta, None, &settings.solver).unwrap_or_else(|e| panic!("{e}"));
+            let mut slack =
+                TieredQp::new(cap, beta, Some(settings.slack_weight), &settings.solver).unwrap_or_else(|e| panic!("{e}"));
+            let mut scratch = Vec::with_capacity(cap);
+            let Some(s_exact) = exact_min_slack(&rows, lo, hi) else { continue };
+            let z_nominal = [0.0_f64.clamp(lo[0], hi[0]), 0.0_f64.clamp(lo[1], hi[1])];
+            let lv = least_violation(&mut plain, &mut slack, &rows, &mut scratch, lo, hi, z_nominal, min_gain);
+            let z = lv.z.unwrap_or_else(|| panic!("case {case}: first stage failed: {:?}", lv.first.status));
+            cases += 1;
+            // s is the least worst violation up to the weighting's trade-off, never below it.
+            let s = lv.first.s;
+            assert!(s >= s_exact - 1e-6, "case {case}: s {s} below the exact minimum {s_exact}");
+            worst_s = worst_s.max((s - s_exact) / (1.0 + s_exact));
+            // z violates no slack row by more than the accepted violation (beyond solver tolerance), which is
+            // s where the DoF removes at least min_gain of the nominal worst violation s_0 (computed here from
+            // the rows), at most s_0 otherwise; no hard row, no box edge.
+            assert!(lv.second.accepted(), "case {case}: the relaxed plain QP must be feasible: {:?}", lv.second.status);
+            let s_0 = rows.iter().filter(|r| r.slack > 0.0).map(|r| (r.a[0] * z_nominal[0] + r.a[1] * z_nominal[1] - r.b) / r.slack).fold(f64::NEG_INFINITY, f64::max);
+            let accepted = accepted_violation(s, s_0, min_gain);
+            assert!(accepted >= s && (accepted <= s_0.max(s)), "case {case}: accepted {accepted} outside [{s}, {s_0}]");
+            if min_gain == 0.0 || s_0 <= 0.0 || (s_0 - s) >= min_gain * s_0 {
+                assert_eq!(accepted, s, "case {case}: the DoF's gain is large enough for the plain least violation");
+            }
+            let s_relaxed = relaxed_slack(accepted);
+            for r in &rows {
+                let v = r.a[0] * z[0] + r.a[1] * z[1] - r.b - r.slack * s_relaxed;
+                assert!(v <= 1e-6 * (1.0 + r.b.abs()), "case {case}: row {r:?} violated by {v} at z {z:?}");
+            }
+            assert!(z[0] >= lo[0] - 1e-9 && z[0] <= hi[0] + 1e-9 && z[1] >= lo[1] - 1e-9 && z[1] <= hi[1] + 1e-9);
+            // And it is the least-cost z at that violation: the enumeration of the relaxed plain problem.
+            let mut relaxed: Vec<([f64; 2], f64)> = rows.iter().map(|r| (r.a, r.b + r.slack * s_relaxed)).collect();
+            relaxed.extend([([1.0, 0.0], hi[0]), ([-1.0, 0.0], -lo[0]), ([0.0, 1.0], hi[1]), ([0.0, -1.0], -lo[1])]);
+            if let Some((_, f_star)) = enumerate(&relaxed, beta, 1e-7) {
+                let f = 0.5 * (z[0] * z[0] + beta * beta * z[1] * z[1]);
+                worst_obj = worst_obj.max((f - f_star) / f_star.max(1.0));
+                assert!(f <= f_star + 1e-6 * f_star.max(1.0), "case {case}: objective {f} above the exact {f_star}");
+                // the tolerance is used: z nearer nominal than the tight optimum, where the band allows it
+                let tight: Vec<([f64; 2], f64)> = rows
+                    .iter()
+                    .map(|r| (r.a, r.b + r.slack * relaxed_slack(s)))
+                    .chain([([1.0, 0.0], hi[0]), ([-1.0, 0.0], -lo[0]), ([0.0, 1.0], hi[1]), ([0.0, -1.0], -lo[1])])
+                    .collect();
+                if let Some((_, f_tight)) = enumerate(&tight, beta, 1e-7) {
+                    assert!(f <= f_tight + 1e-6 * f_tight.max(1.0), "case {case}: a wider band cannot cost more");
+                    nearer += usize::from(f < f_tight - 1e-6 * f_tight.max(1.0));
+                }
+            }
         }
-        assert!(z[0] >= lo[0] - 1e-9 && z[0] <= hi[0] + 1e-9 && z[1] >= lo[1] - 1e-9 && z[1] <= hi[1] + 1e-9);
-        // And it is the least-cost z at that violation: the enumeration of the relaxed plain problem.
-        let mut relaxed: Vec<([f64; 2], f64)> = rows.iter().map(|r| (r.a, r.b + r.slack * s_relaxed)).collect();
-        relaxed.extend([([1.0, 0.0], hi[0]), ([-1.0, 0.0], -lo[0]), ([0.0, 1.0], hi[1]), ([0.0, -1.0], -lo[1])]);
-        if let Some((_, f_star)) = enumerate(&relaxed, beta, 1e-7) {
-            let f = 0.5 * (z[0] * z[0] + beta * beta * z[1] * z[1]);
-            worst_obj = worst_obj.max((f - f_star) / f_star.max(1.0));
-            assert!(f <= f_star + 1e-6 * f_star.max(1.0), "case {case}: objective {f} above the exact {f_star}");
+        println!(
+            "least violation, min_gain {min_gain}: {cases} instances, worst (s - s*)/(1 + s*) {worst_s:.2e}, worst \
+             objective excess {worst_obj:.2e}, {nearer} nearer nominal than at min_gain 0"
+        );
+        assert!(cases > 1000);
+        assert!(worst_s < 1e-2, "the first stage's weighting trades s for |z| too much: {worst_s}");
+        if min_gain > 0.0 {
+            assert!(nearer > 50, "the wider band changed z in only {nearer} instances");
+        } else {
+            assert_eq!(nearer, 0);
         }
     }
-    println!("least violation: {cases} instances, worst (s - s*)/(1 + s*) {worst_s:.2e}, worst objective excess {worst_obj:.2e}");
-    assert!(cases > 1000);
-    assert!(worst_s < 1e-2, "the first stage's weighting trades s for |z| too much: {worst_s}");
 }
 
 #[test]
@@ -1294,7 +1326,7 @@ fn weighted_first_stage_is_the_exact_minimum_of_its_objective() {
         let mut slack = TieredQp::new(cap, beta, Some(w), &settings.solver).unwrap_or_else(|e| panic!("{e}"));
         let mut scratch = Vec::with_capacity(cap);
         let Some((x_star, f_star)) = exact_weighted_first_stage(&rows, lo, hi, beta, w) else { continue };
-        let lv = least_violation(&mut plain, &mut slack, &rows, &mut scratch, lo, hi);
+        let lv = least_violation(&mut plain, &mut slack, &rows, &mut scratch, lo, hi, [0.0; 2], 0.0);
         assert!(lv.first.accepted(), "case {case}: {:?}", lv.first.status);
         let (z, s) = (lv.first.z, lv.first.s);
         let f = 0.5 * (z[0] * z[0] + beta * beta * z[1] * z[1]) + w * s * s;
