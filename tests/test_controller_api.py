@@ -122,3 +122,35 @@ def test_step_is_finite_and_within_limits(model, variant):
     for key in ("task_error", "z_dq", "v_n", "k_n", "d_n", "q_d", "q_mid_dist", "dk_n", "dd_n", "h_min", "tank"):
         assert key in tel, key
     assert len(tel["task_error"]) == 6 and len(tel["q_d"]) == 7
+
+
+
+def test_barrier_rows_of_the_last_tick_are_the_rows_at_that_state(model):
+    """`barrier_rows(controller)` gives the rows of the tick just taken: the state-dependent parts equal
+    `barrier_rows_at` at the same (q, qd, obstacles) and settings (an evaluation without controller
+    state), the null-space columns are the controller's (non-zero), and the rows are obstacle-major."""
+    from nscbf import _native
+
+    settings = {"safety": {"a_br": 2.0, "gamma": 3.0}}
+    c = Controller(model, settings)
+    c.reset(Q0)
+    qd = np.array([0.1, -0.2, 0.15, 0.1, -0.1, 0.2, 0.05])
+    tip = model.pose(Q0)[:3, 3]
+    # two heads, one near the elbow's side of the tip, one farther, both moving
+    obstacles = np.array([[tip[0] + 0.25, tip[1] + 0.2, tip[2] + 0.25, -0.3, 0.0, 0.0, 0.1],
+                          [tip[0] - 0.4, tip[1] - 0.3, tip[2] + 0.4, 0.0, 0.2, -0.1, 0.15]])
+    step(c, model, q=Q0, qd=np.zeros(7), obstacles=obstacles)
+    q1 = Q0 + 0.001 * qd
+    step(c, model, t=0.001, q=q1, qd=qd, obstacles=obstacles)  # the rows must be this tick's, not the first's
+    live = _native.barrier_rows(c)
+    fresh = _native.barrier_rows_at(model, q1, qd, obstacles, settings["safety"])
+    stale = _native.barrier_rows_at(model, Q0, np.zeros(7), obstacles, settings["safety"])
+    assert not np.allclose(stale["d_dot"], fresh["d_dot"])  # the two ticks are told apart
+    n_caps = len(model.capsules())
+    assert len(live["h"]) == 2 * n_caps
+    assert list(live["obstacle"]) == [o for o in range(2) for _ in range(n_caps)]
+    assert list(live["capsule"]) == list(range(n_caps)) * 2
+    for key in ("h", "d", "gap", "d_dot", "kappa", "b_bf", "A_bf", "rho", "n"):
+        assert np.allclose(live[key], fresh[key], rtol=1e-12, atol=1e-12), key
+    assert np.all(np.asarray(fresh["A_z"]) == 0.0)
+    assert np.any(np.asarray(live["A_z"]) != 0.0)
