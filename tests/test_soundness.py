@@ -5,7 +5,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from nscbf.soundness import criteria, main
+from nscbf.soundness import AGAINST_FIRST, criteria, main, table
 
 
 def row(index: int, variant: str, **kw) -> dict:
@@ -47,3 +47,21 @@ def test_cli_refuses_a_folder_without_results(tmp_path: Path, capsys) -> None:
     except SystemExit as e:
         assert e.code == 2
     assert "no results.parquet" in capsys.readouterr().err
+
+
+def test_each_column_against_the_first_counts_where_its_ns_qp_is_less_safe(tmp_path: Path) -> None:
+    first, second = tmp_path / "first", tmp_path / "second"
+    for d in (first, second):
+        d.mkdir()
+    pq.write_table(pa.Table.from_pylist([r for i in range(4) for r in (row(i, "no_qp"), row(i, "ns_qp"))]),
+                   first / "results.parquet")
+    pq.write_table(pa.Table.from_pylist([
+        row(0, "no_qp"), row(0, "ns_qp", h_min=0.05),                   # h lower by 0.05: counted
+        row(1, "no_qp"), row(1, "ns_qp", h_min=0.095, d_min_m=0.299),   # both within the margins: not
+        row(2, "no_qp"), row(2, "ns_qp", d_min_m=0.29),                 # D_min lower by 10 mm: counted
+        row(3, "no_qp"), row(3, "ns_qp", h_min=0.5, d_min_m=0.4),       # better: not
+        row(7, "no_qp"), row(7, "ns_qp", h_min=-1.0),                   # not in the first: not compared
+    ]), second / "results.parquet")
+    lines = table([first, second], ["a", "b"]).splitlines()
+    row_of = next(line for line in lines if line.startswith(f"| {AGAINST_FIRST} |"))
+    assert row_of == f"| {AGAINST_FIRST} | – | 1 / 1 of 4 |"

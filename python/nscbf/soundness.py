@@ -17,7 +17,9 @@ Episodes are paired by index; a pair counts only when both variants ran without 
 - main task: ns_qp's deviation against no_qp <= 2 mm and 0.02 rad; above 5 mm, and of those flagged with
   a cause (main_task_flag, where the folder has it); and among the contact-free episodes where neither
   run's joint speed guard acted (speed_guard_ticks, where the folder has it), i.e. where the task stayed
-  within the Panda's joint speed.
+  within the Panda's joint speed;
+- with several folders, each one's ns_qp against the first folder's ns_qp in the same episodes (h_min lower
+  by more than 0.01, D_min lower by more than 2 mm): what a change costs where the first one helped.
 """
 
 from __future__ import annotations
@@ -121,8 +123,26 @@ def criteria(folder: Path) -> dict[str, str]:
     return out
 
 
+AGAINST_FIRST = "ns_qp below the first column's ns_qp: h_min by > 0.01 / D_min by > 2 mm"
+
+
+def against(folder: Path, reference: Path) -> str:
+    """How often folder's ns_qp is less safe than reference's ns_qp in the same episode (paired by index,
+    episodes that ran in both): h_min lower by more than 0.01, and separately D_min lower by more than 2 mm."""
+    mine = {int(a["index"]): a for a, _ in pairs(folder)}
+    ref = {int(a["index"]): a for a, _ in pairs(reference)}
+    common = sorted(set(mine) & set(ref))
+    h = sum(_num(mine[i], "h_min") < _num(ref[i], "h_min") - 0.01 for i in common)
+    d = sum(_num(mine[i], "d_min_m") < _num(ref[i], "d_min_m") - 0.002 for i in common)
+    return f"{h} / {d} of {len(common)}"
+
+
 def table(folders: Sequence[Path], names: Sequence[str]) -> str:
     cols = [criteria(f) for f in folders]
+    if len(folders) > 1:
+        # what a change costs where the method did help: each column against the first (a trade-off's reference)
+        for f, c in zip(folders[1:], cols[1:]):
+            c[AGAINST_FIRST] = against(f, folders[0])
     keys = list(dict.fromkeys(k for c in cols for k in c))
     lines = ["| criterion | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     lines += ["| " + k + " | " + " | ".join(c.get(k, "–") for c in cols) + " |" for k in keys]
