@@ -6,7 +6,7 @@ import re
 import numpy as np
 import pytest
 
-from nscbf import Controller
+from nscbf import Controller, _native
 
 Q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
 
@@ -124,13 +124,10 @@ def test_step_is_finite_and_within_limits(model, variant):
     assert len(tel["task_error"]) == 6 and len(tel["q_d"]) == 7
 
 
-
 def test_barrier_rows_of_the_last_tick_are_the_rows_at_that_state(model):
     """`barrier_rows(controller)` gives the rows of the tick just taken: the state-dependent parts equal
     `barrier_rows_at` at the same (q, qd, obstacles) and settings (an evaluation without controller
     state), the null-space columns are the controller's (non-zero), and the rows are obstacle-major."""
-    from nscbf import _native
-
     settings = {"safety": {"a_br": 2.0, "gamma": 3.0}}
     c = Controller(model, settings)
     c.reset(Q0)

@@ -219,6 +219,7 @@ impl BarrierRow {
         // the row; 22 early-exit tests still 80).
         let scalars = [self.h, self.d, self.gap, self.d_dot, self.b_bf, self.kappa, self.b_z, self.a_z[0], self.a_z[1]];
         let vectors = [self.rho.x, self.rho.y, self.rho.z, self.n.x, self.n.y, self.n.z];
+        #[allow(clippy::eq_op)] // x - x is the finiteness test itself (above)
         let zero_if_finite = |xs: &[f64]| xs.iter().fold(0.0, |acc, x| acc + (x - x));
         zero_if_finite(&scalars) + zero_if_finite(&self.a_bf) + zero_if_finite(&vectors) == 0.0
     }

@@ -225,6 +225,13 @@ struct Bounds {
     tank: TankTick,
 }
 
+impl Bounds {
+    /// `z` moved into this tick's box (lo wins where the box is empty).
+    fn clamp(&self, z: [f64; 2]) -> [f64; 2] {
+        [z[0].clamp(self.lo[0], self.hi[0].max(self.lo[0])), z[1].clamp(self.lo[1], self.hi[1].max(self.lo[1]))]
+    }
+}
+
 /// The rows stage's counts (the rows themselves are in `qp_rows`).
 #[derive(Debug, Clone, Copy, Default)]
 struct RowCounts {
@@ -609,7 +616,7 @@ impl SafetyLayer {
     fn least_violation(&mut self, bounds: &Bounds, out: &mut Outcome) {
         let (lo, hi) = (bounds.lo, bounds.hi);
         // nominal: no variation, as far as this tick's box allows
-        let z_nominal = [0.0_f64.clamp(lo[0], hi[0].max(lo[0])), 0.0_f64.clamp(lo[1], hi[1].max(lo[1]))];
+        let z_nominal = bounds.clamp([0.0; 2]);
         let (qp_rows, min_gain) = (&self.qp_rows, self.settings.fallback_min_gain);
         let lv = least_violation(&mut self.qp, &mut self.slack_qp, qp_rows, &mut self.relaxed_rows, lo, hi, z_nominal, min_gain);
         out.slack_status = QpStatus::of(&lv.first);
@@ -625,7 +632,7 @@ impl SafetyLayer {
                 out.fallback = Fallback::LeastViolation;
             }
             None => {
-                out.z = [bounds.prev[0].clamp(lo[0], hi[0].max(lo[0])), bounds.prev[1].clamp(lo[1], hi[1].max(lo[1]))];
+                out.z = bounds.clamp(bounds.prev);
                 out.fallback = Fallback::Hold;
             }
         }
@@ -643,12 +650,11 @@ impl SafetyLayer {
     /// rates) first, then the tank (dk_n lowered just enough). A z the tank cannot take even then is
     /// replaced by the shutdown, which never drains it.
     fn repair(&self, input: &SafetyInput<'_>, bounds: &Bounds, out: &Outcome) -> ([f64; 2], bool, Fallback) {
-        let (lo, hi) = (bounds.lo, bounds.hi);
         let mut z = out.z;
         let mut fallback = out.fallback;
         let mut repaired = false;
         if fallback != Fallback::Shutdown {
-            let clamped = [z[0].clamp(lo[0], hi[0].max(lo[0])), z[1].clamp(lo[1], hi[1].max(lo[1]))];
+            let clamped = bounds.clamp(z);
             let fixed = bounds.tank.repair(clamped);
             repaired = (fixed[0] - z[0]).abs() > 1e-9 || (fixed[1] - z[1]).abs() > 1e-9;
             z = fixed;
@@ -779,6 +785,7 @@ pub struct LeastViolation {
 /// [`accepted_violation`]. The plain least violation never brakes a null-space motion that raises h:
 /// braking would only lower dh/dt, i.e. raise s; the wider band only moves z toward nominal. `scratch`
 /// holds the relaxed rows (capacity >= rows.len(), so nothing allocates).
+#[allow(clippy::too_many_arguments)]
 pub fn least_violation(
     plain: &mut TieredQp,
     slack: &mut TieredQp,
@@ -794,7 +801,9 @@ pub fn least_violation(
     if !first.accepted() {
         return LeastViolation { first, second: unsolved, z: None };
     }
-    let s = relaxed_slack(accepted_violation(first.s, worst_violation(rows, z_nominal), min_gain));
+    // s_0 is only needed where the band can widen (never at the default 0)
+    let accepted = if min_gain > 0.0 { accepted_violation(first.s, worst_violation(rows, z_nominal), min_gain) } else { first.s };
+    let s = relaxed_slack(accepted);
     scratch.clear();
     scratch.extend(rows.iter().map(|r| QpRow { a: r.a, b: r.b + r.slack * s, slack: 0.0 }));
     let second = plain.solve(scratch, lo, hi);
