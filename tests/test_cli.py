@@ -171,8 +171,9 @@ def test_failing_episode_exits_1_and_logs_the_error(tmp_path: Path, capsys, monk
 REFLEX_SCENE = BASE.replace("q0 = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8]",
                             "q0 = [-1.4387, -1.0414, 1.3441, -2.1406, 1.0086, 1.6801, 0.3176]").replace(
     "nullspace_stiffness = 10.0",
-    # a deliberately unsound null-space impedance (stiff, barely damped, no saturation) from a far start
-    "nullspace_stiffness = 40.0\nnullspace_damping = 1.0\nnullspace_velocity_limit = 1e6")
+    # a deliberately unsound null-space impedance (stiff, barely damped, no saturation) from a far start,
+    # without the speed guard (which holds even this one)
+    "nullspace_stiffness = 40.0\nnullspace_damping = 1.0\nnullspace_velocity_limit = 1e6\nspeed_guard = false")
 
 
 @pytest.mark.parametrize("reflex", ["log", "stop"])
@@ -191,6 +192,21 @@ def test_joint_speed_reflex_is_logged_counted_and_can_stop(tmp_path: Path, capsy
     else:
         assert code == 0, err
         assert metrics["steps"] == 200
+
+
+def test_speed_guard_holds_even_the_unsound_null_space(tmp_path: Path, capsys) -> None:
+    """The reflex scene with the speed guard on (the default): the rate limit spends its budget on the
+    guard's correction first (docs/nominal-controller.md, Limits), so even this null-space impedance keeps
+    every joint within 0.95 qd_max (before that ordering, the same scene passed qd_max with the guard on)."""
+    text = REFLEX_SCENE.replace("\nspeed_guard = false", "")
+    text = text.replace("duration = 1.0", "duration = 0.2").replace("t = 0.5", "t = 0.1").replace("t = 1.0", "t = 0.2")
+    scenario = tmp_path / "guarded.toml"
+    scenario.write_text(text)
+    code, out, err = run_cli(["run", str(scenario), "--out", str(tmp_path), "--variant", "no_qp"], capsys)
+    assert code == 0, err
+    metrics = json.loads((tmp_path / "tiny.metrics.json").read_text())
+    assert metrics["speed_guard_ticks"] > 0
+    assert metrics["qd_limit_violation_ticks"] == 0 and metrics["qd_limit_ratio_max"] <= 0.95 * 1.01
 
 
 def test_summary_shows_max_task_error_and_a_dash_beyond_the_ttc_horizon() -> None:

@@ -173,6 +173,31 @@ def test_speed_guard_holds_qd_max_through_a_near_singular_posture() -> None:
         assert m["qd_limit_ratio_max"] <= 0.95 * 1.01
 
 
+def test_speed_guard_holds_the_tip_speed_toward_a_far_reference(tmp_path: Path) -> None:
+    """A waypoint 0.52 m away (up, back and sideways, clear of the table) reached in 0.1 s at default
+    gains: in MuJoCo (the tip speed of its true tip positions) the joints' speeds add up to more than the
+    Panda's 1.7 m/s without the tip's bound; with it (the default) the tip stays within the guard's 0.95 x
+    1.7 m/s and every joint within 0.95 qd_max, in both variants, and the tip still arrives. (Far steps
+    down or out of reach make the arm strike the table or a joint's mechanical limit, whose impulse no
+    command bounds.)"""
+    q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
+    probe = scn.load(scenario_file(tmp_path, q0=q0, duration=0.1, task=""))
+    goal = np.asarray(scn.load_model(probe).pose(q0))[:3, 3] + [-0.3, 0.3, 0.3]
+    path = scenario_file(tmp_path, q0=q0, duration=2.0, task=f"{{ t = 0.1, position = {goal.tolist()} }}", name="far")
+    sc = scn.load(path)
+    off = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), tip_speed_max=1e3))
+    unbounded = runner.run_variants(off, ["no_qp"], None, progress=False, record=False)[0].metrics
+    res = {r.variant: r.metrics for r in runner.run_variants(sc, ["no_qp", "ns_qp"], None, progress=False, record=False)}
+    print(f"\ntip speed: {unbounded['tip_speed_max_m_s']:.2f} m/s without the tip's bound, "
+          + ", ".join(f"{v} {m['tip_speed_max_m_s']:.3f} m/s" for v, m in res.items()) + " with it")
+    assert unbounded["tip_speed_max_m_s"] > 1.7
+    for m in res.values():
+        assert m["contacts"] == 0 and m["speed_guard_ticks"] > 0
+        assert m["tip_speed_max_m_s"] <= 0.95 * 1.7 * 1.01
+        assert m["qd_limit_ratio_max"] <= 0.95 * 1.01
+        assert m["task_error_final_m"] < 0.005
+
+
 def test_join_boxes_tank_stays_above_delta(join_boxes) -> None:
     res = join_boxes["ns_qp"]
     sc = scn.load(REPO / "scenarios" / "join_boxes.toml")

@@ -8,7 +8,7 @@ use nscbf_model::{Mat7, RobotData, RobotModel, Vec7};
 
 use crate::error::ControlError;
 use crate::impedance::{decoupling_torque, nullspace_torque, pose_error, task_feedforward_torque, task_torque, TaskSpace};
-use crate::limits::{Guarded, JointSpeedGuard, TorqueLimiter};
+use crate::limits::{Guarded, JointSpeedGuard, TipMotion, TorqueLimiter};
 use crate::nullspace::{null_space, NullSpace, NullSpaceTracker};
 use crate::observer::{MomentumObserver, OBSERVER_GAIN};
 use crate::q_desired::{solve_q_desired, solve_q_desired_reusing, QDesiredEvaluation, QDesiredSolution};
@@ -118,7 +118,10 @@ impl Controller {
         let limiter = TorqueLimiter::new(model.tau_max() * settings.torque_limit_scale(), settings.torque_rate_limit() * dt);
         let speed_guard = settings
             .speed_guard()
-            .then(|| JointSpeedGuard::new(model.qd_max() * settings.speed_guard_fraction(), settings.speed_guard_rate()));
+            .then(|| {
+                let fraction = settings.speed_guard_fraction();
+                JointSpeedGuard::new(model.qd_max() * fraction, settings.tip_speed_max() * fraction, settings.speed_guard_rate())
+            });
         let nominal = NominalTelemetry {
             k_n: settings.nullspace_stiffness(),
             d_n: settings.nullspace_damping(),
@@ -253,11 +256,23 @@ impl Controller {
         // the arm back is no reason to cut the torque.
         let tau_motion = u_nominal + tau_qp;
         let tau_ext = self.observer.estimate(&data.mass, qd);
+        let tip = TipMotion::of(data, qd);
         let guarded = self
             .speed_guard
-            .map(|g| g.apply(&(tau_motion + tau_ext), qd, &data.mass, &mass_inv, &data.coriolis_qd))
+            .map(|g| g.apply(&(tau_motion + tau_ext), qd, &data.mass, &mass_inv, &data.coriolis_qd, &tip))
             .unwrap_or(Guarded { correction: Vec7::zeros(), guarded: 0 });
-        let limited = self.limiter.apply(&(tau_motion + guarded.correction + data.gravity));
+        // The torque the arm keeps under the rate limit is last tick's, whose acceleration at this state may
+        // already break the guard's bounds (they tighten as a joint speeds up): bring it inside them first,
+        // so that the rate limit never starves the guard's correction in favour of the laws' request.
+        let hold = match &self.speed_guard {
+            Some(g) => {
+                let last = *self.limiter.last();
+                let held = g.apply(&(last - data.gravity + tau_ext), qd, &data.mass, &mass_inv, &data.coriolis_qd, &tip);
+                last + held.correction
+            }
+            None => *self.limiter.last(),
+        };
+        let limited = self.limiter.apply_holding(&(tau_motion + guarded.correction + data.gravity), &hold);
         finite_computed("commanded torque", limited.tau.as_slice(), t)?;
 
         // Commit the tick.
@@ -722,6 +737,51 @@ mod tests {
         eprintln!("peak |qd_i| / qd_max,i: {:.2} without the guard, {:.3} with it", peak[0], peak[1]);
         assert!(peak[0] > 1.0, "the case does not exceed qd_max without the guard ({})", peak[0]);
         assert!(peak[1] <= 0.95 * 1.01, "with the guard: {} x qd_max", peak[1]);
+    }
+
+    #[test]
+    fn speed_guard_holds_the_tip_speed_where_the_impedance_demands_more() {
+        // The default task stepped 0.46 m (a scenario waypoint far from the last, or a jump of the reference):
+        // with every joint within its limit the joints' speeds add up to a tip speed past the Panda's 1.7
+        // m/s; with the tip's bound (the default) the tip stays within 0.95 of 1.7 m/s, every joint within
+        // 0.95 qd_max (to the 1 kHz steps), and the tip still arrives.
+        let q0 = Vec7::from_column_slice(&[0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8]);
+        let (mut peak, mut joint_peak) = ([0.0f64; 2], [0.0f64; 2]);
+        for (k, tip_speed_max) in [1e3, 1.7].into_iter().enumerate() {
+            let settings = ControllerSettings::builder()
+                .variant(Variant::NoQp)
+                .tip_speed_max(tip_speed_max)
+                .build()
+                .unwrap();
+            let mut c = Controller::new(panda(), settings, 1e-3).unwrap();
+            let mut data = RobotData::new(c.model());
+            c.model().update_kinematics(&mut data, &q0);
+            let mut reference = TaskReference::fixed(&data.tip_pose);
+            reference.position += Vector3::new(0.1, 0.4, -0.2);
+            let model = c.model().clone();
+            let (mut q, mut qd) = (q0, Vec7::zeros());
+            c.reset(&q).unwrap();
+            for i in 0..2000 {
+                let tau = *c.step(&ControlInput { t: i as f64 * 1e-3, q, qd, reference, obstacles: &[] }).unwrap();
+                model.update(&mut data, &q, &qd);
+                let qdd = data.mass.cholesky().unwrap().solve(&(tau - data.coriolis * qd - data.gravity));
+                qd += qdd * 1e-3;
+                q += qd * 1e-3;
+                model.update_kinematics(&mut data, &q);
+                peak[k] = peak[k].max((data.jacobian.fixed_rows::<3>(0) * qd).norm());
+                joint_peak[k] = joint_peak[k].max((0..7).map(|j| qd[j].abs() / model.qd_max()[j]).fold(0.0, f64::max));
+            }
+            if k == 1 {
+                assert!(c.telemetry().nominal.task_error_norm_m < 0.01, "the tip did not arrive: {}", c.telemetry().nominal.task_error_norm_m);
+            }
+        }
+        eprintln!(
+            "peak tip speed: {:.2} m/s without the tip's bound, {:.3} m/s with it (joints: {:.3}, {:.3} x qd_max)",
+            peak[0], peak[1], joint_peak[0], joint_peak[1]
+        );
+        assert!(joint_peak[1] <= 0.95 * 1.01, "with the tip's bound a joint reached {} x qd_max", joint_peak[1]);
+        assert!(peak[0] > 1.7, "the case does not exceed 1.7 m/s without the tip's bound ({})", peak[0]);
+        assert!(peak[1] <= 0.95 * 1.7 * 1.01, "with the tip's bound: {} m/s", peak[1]);
     }
 
     #[test]

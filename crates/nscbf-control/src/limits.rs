@@ -13,7 +13,8 @@
 //! controller passes G(q0)): the episode starts as if the robot had been holding itself in gravity
 //! compensation, as it does on the real arm before a torque controller takes over.
 
-use nscbf_model::{Mat7, Vec7};
+use nalgebra::Vector3;
+use nscbf_model::{Mat3x7, Mat7, RobotData, Vec7};
 
 /// Saturation box and rate limit, with the last commanded torque.
 #[derive(Debug, Clone, Copy)]
@@ -65,6 +66,43 @@ impl TorqueLimiter {
         Limited { tau: out, saturated, rate_limited }
     }
 
+    /// [`TorqueLimiter::apply`] with the rate limit's budget spent on `hold` first: the change from the
+    /// last command toward `hold` (a torque the caller needs this tick, here the last command corrected
+    /// so that the speed guard's bounds hold at the new state), then as much of the change from `hold`
+    /// toward `tau` (saturated) as the rate limit leaves, scaled by one factor. Where `hold` is the last
+    /// command this is `apply(tau)` exactly. Where `hold` itself needs more than the rate limit, the
+    /// change toward it is scaled down and `tau` gets nothing this tick. Since the result is a convex
+    /// combination of `hold` and saturate(`tau`), a property linear in the torque (the guard's bounds on the
+    /// acceleration) that both have, it has too.
+    pub fn apply_holding(&self, tau: &Vec7, hold: &Vec7) -> Limited {
+        if hold == &self.last {
+            return self.apply(tau);
+        }
+        let saturate = |t: &Vec7| t.zip_map(&self.tau_limit, |x, l| x.clamp(-l, l));
+        let hold = saturate(hold);
+        let to_hold = hold - self.last;
+        let need = to_hold.amax();
+        if need > self.max_step {
+            let rate_limited = to_hold.iter().filter(|d| d.abs() > self.max_step).count() as u32;
+            let saturated = (0..7).filter(|&i| tau[i].abs() > self.tau_limit[i]).count() as u32;
+            return Limited { tau: self.last + to_hold * (self.max_step / need), saturated, rate_limited: rate_limited.max(1) };
+        }
+        let target = saturate(tau);
+        let saturated = (0..7).filter(|&i| tau[i].abs() > self.tau_limit[i]).count() as u32;
+        let change = target - hold;
+        // Largest s in [0, 1] with |hold + s change - last| <= max_step on every joint (s = 0 satisfies it).
+        let mut scale = 1.0f64;
+        let mut rate_limited = 0;
+        for i in 0..7 {
+            let room = if change[i] > 0.0 { self.max_step - to_hold[i] } else { self.max_step + to_hold[i] };
+            if change[i] != 0.0 && room < change[i].abs() {
+                scale = scale.min(room / change[i].abs());
+                rate_limited += 1;
+            }
+        }
+        Limited { tau: hold + change * scale, saturated, rate_limited }
+    }
+
     /// Record `tau` as the torque sent this tick.
     pub fn commit(&mut self, tau: &Vec7) {
         self.last = *tau;
@@ -76,54 +114,142 @@ impl TorqueLimiter {
     }
 }
 
-/// Joint speed guard: a barrier on each joint's speed, enforced on the commanded acceleration. With the
-/// model's acceleration a = M^-1 (tau - C qd) (tau without gravity, which the command cancels), each joint
-/// keeps min(-rate (limit_i + qd_i), 0) <= a_i <= max(rate (limit_i - qd_i), 0), so that no command drives
-/// |qd_i| toward limit_i faster than exponentially. The bounds stop at 0: a joint that is beyond the limit
-/// got there by an external force (in the simulation, a person's push), and the guard then only keeps the
-/// command from accelerating it further; braking it would make the arm resist the push, which raised the
-/// contact's severity in campaigns. The torque is corrected by M (clamp(a) - a): the clamped joints get
-/// exactly their bound, every other joint keeps its acceleration, and a torque whose accelerations are
-/// inside the bounds passes unchanged.
+/// Speed guard: a barrier on each joint's speed and on the tip's linear speed, enforced on the commanded
+/// acceleration. With the model's acceleration a = M^-1 (tau - C qd) (tau without gravity, which the
+/// command cancels), each joint keeps min(-rate (limit_i + qd_i), 0) <= a_i <= max(rate (limit_i - qd_i), 0),
+/// so that no command drives |qd_i| toward limit_i faster than exponentially, and the tip, at linear
+/// velocity v = J_v qd, keeps d|v|/dt = v^.(J_v a + Jdot_v qd) <= max(rate (tip_limit - |v|), 0). The bounds
+/// stop at 0: a joint (or tip) beyond its limit got there by an external force (in the simulation, a
+/// person's push), and the guard then only keeps the command from accelerating it further; braking it would
+/// make the arm resist the push, which raised the contact's severity in campaigns.
+///
+/// The corrected acceleration is the point of the joint box and the tip's half-space nearest to a
+/// (Euclidean in a, [`project_box_halfspace`]) and the torque is corrected by M (a* - a). Where the tip's
+/// bound does not bind this is the joint-wise clamp: the clamped joints get exactly their bound, every other
+/// joint keeps its acceleration, and a torque whose accelerations are inside the bounds passes unchanged.
+/// Where it binds, every joint that is not at a bound gives up acceleration in proportion to how much it
+/// moves the tip along v.
 #[derive(Debug, Clone, Copy)]
 pub struct JointSpeedGuard {
     limit: Vec7,
     rate: f64,
+    tip_limit: f64,
 }
+
+/// Below this tip speed (m/s) the direction v^ is not defined well enough to bound d|v|/dt; the tip's
+/// bound, tens of m/s^2 there, cannot bind anyway.
+const TIP_SPEED_FLOOR: f64 = 1e-6;
 
 /// What one application of the guard did.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Guarded {
-    /// The torque correction M (clamp(a) - a) to add (zero when nothing binds).
+    /// The torque correction M (a* - a) to add (zero when nothing binds).
     pub correction: Vec7,
-    /// Joints whose acceleration was clamped.
+    /// Bounds that bind: joints at a bound, plus one when the tip's bound binds.
     pub guarded: u32,
 }
 
+/// The tip's linear motion at the state the guard acts on: J_v (the tip Jacobian's translational rows),
+/// v = J_v qd and Jdot_v qd.
+#[derive(Debug, Clone, Copy)]
+pub struct TipMotion {
+    pub jacobian: Mat3x7,
+    pub velocity: Vector3<f64>,
+    pub bias_acceleration: Vector3<f64>,
+}
+
+impl TipMotion {
+    /// The tip's motion at (q, qd), from `data` updated there (`RobotModel::update`).
+    pub fn of(data: &RobotData, qd: &Vec7) -> Self {
+        let jacobian: Mat3x7 = data.jacobian.fixed_rows::<3>(0).into_owned();
+        Self { jacobian, velocity: jacobian * qd, bias_acceleration: data.jdot_qd.fixed_rows::<3>(0).into_owned() }
+    }
+}
+
 impl JointSpeedGuard {
-    /// `limit`: per-joint speed limit (rad/s, > 0); `rate`: how fast a speed may close its gap to it (1/s).
-    pub fn new(limit: Vec7, rate: f64) -> Self {
-        Self { limit, rate }
+    /// `limit`: per-joint speed limit (rad/s, > 0); `tip_limit`: the tip's linear speed limit (m/s, > 0;
+    /// infinity: none); `rate`: how fast a speed may close its gap to its limit (1/s).
+    pub fn new(limit: Vec7, tip_limit: f64, rate: f64) -> Self {
+        Self { limit, rate, tip_limit }
     }
 
     /// The correction of `tau` (gravity excluded, the estimated external torque included) at speed `qd`,
-    /// with the mass matrix, its inverse and the Coriolis and centrifugal torque C qd at that state.
-    pub fn apply(&self, tau: &Vec7, qd: &Vec7, mass: &Mat7, mass_inv: &Mat7, coriolis_qd: &Vec7) -> Guarded {
+    /// with the mass matrix, its inverse, the Coriolis and centrifugal torque C qd and the tip's motion at
+    /// that state.
+    pub fn apply(&self, tau: &Vec7, qd: &Vec7, mass: &Mat7, mass_inv: &Mat7, coriolis_qd: &Vec7, tip: &TipMotion) -> Guarded {
         let a = mass_inv * (tau - coriolis_qd);
-        let mut delta = Vec7::zeros();
-        let mut guarded = 0;
+        let lo = Vec7::from_fn(|i, _| (-self.rate * (self.limit[i] + qd[i])).min(0.0));
+        let hi = Vec7::from_fn(|i, _| (self.rate * (self.limit[i] - qd[i])).max(0.0));
+        let speed = tip.velocity.norm();
+        let projected = if speed > TIP_SPEED_FLOOR && self.tip_limit.is_finite() {
+            let dir = tip.velocity / speed;
+            let w = tip.jacobian.transpose() * dir;
+            let b = (self.rate * (self.tip_limit - speed)).max(0.0) - dir.dot(&tip.bias_acceleration);
+            project_box_halfspace(&a, &lo, &hi, &w, b)
+        } else {
+            Projected { a: a.zip_zip_map(&lo, &hi, |x, l, h| x.clamp(l, h)), halfspace_binds: false }
+        };
+        let mut guarded = u32::from(projected.halfspace_binds);
         for i in 0..7 {
-            let hi = (self.rate * (self.limit[i] - qd[i])).max(0.0);
-            let lo = (-self.rate * (self.limit[i] + qd[i])).min(0.0);
-            let clamped = a[i].clamp(lo, hi);
-            if clamped != a[i] {
-                delta[i] = clamped - a[i];
-                guarded += 1;
+            if projected.a[i] != a[i] {
+                guarded += u32::from(projected.a[i] <= lo[i] || projected.a[i] >= hi[i]);
             }
         }
-        let correction = if guarded > 0 { mass * delta } else { Vec7::zeros() };
+        let correction = if projected.a != a { mass * (projected.a - a) } else { Vec7::zeros() };
         Guarded { correction, guarded }
     }
+}
+
+/// The result of [`project_box_halfspace`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Projected {
+    /// The nearest point.
+    pub a: Vec7,
+    /// The half-space's bound was needed (the box's nearest point violated it).
+    pub halfspace_binds: bool,
+}
+
+/// The point of {lo <= x <= hi, w.x <= b} nearest to `a` (Euclidean), lo <= hi. By the KKT conditions it is
+/// x(l) = clamp(a - l w, lo, hi) for the l >= 0 at which w.x(l) = b (or l = 0 if x(0) satisfies the bound);
+/// w.x(l) is continuous, piecewise linear and nonincreasing in l, so l is found exactly by walking its
+/// breakpoints in order. If even l -> infinity (every joint that moves along w at the bound against it)
+/// exceeds b, the half-space misses the box and that limit, the box's point with the least w.x nearest to
+/// `a`, is returned. Allocates nothing.
+pub fn project_box_halfspace(a: &Vec7, lo: &Vec7, hi: &Vec7, w: &Vec7, b: f64) -> Projected {
+    let at = |l: f64| (a - w * l).zip_zip_map(lo, hi, |x, lo, hi| x.clamp(lo, hi));
+    let x0 = at(0.0);
+    if w.dot(&x0) <= b {
+        return Projected { a: x0, halfspace_binds: false };
+    }
+    // Breakpoints: where a_i - l w_i crosses hi_i or lo_i (l > 0 only for the bound it moves toward).
+    let mut breaks = [f64::INFINITY; 14];
+    let mut n = 0;
+    for i in 0..7 {
+        if w[i] != 0.0 {
+            for bound in [hi[i], lo[i]] {
+                let l = (a[i] - bound) / w[i];
+                if l > 0.0 && l.is_finite() {
+                    breaks[n] = l;
+                    n += 1;
+                }
+            }
+        }
+    }
+    let breaks = &mut breaks[..n];
+    breaks.sort_unstable_by(f64::total_cmp);
+    let (mut l0, mut f0) = (0.0, w.dot(&x0));
+    for &l1 in breaks.iter() {
+        let f1 = w.dot(&at(l1));
+        if f1 <= b {
+            // f is linear on [l0, l1]: interpolate its root.
+            let l = if f0 > f1 { l0 + (l1 - l0) * (f0 - b) / (f0 - f1) } else { l1 };
+            return Projected { a: at(l), halfspace_binds: true };
+        }
+        (l0, f0) = (l1, f1);
+    }
+    // Past the last breakpoint f is constant: the half-space misses the box.
+    let corner = Vec7::from_fn(|i, _| if w[i] > 0.0 { lo[i] } else if w[i] < 0.0 { hi[i] } else { x0[i] });
+    Projected { a: corner, halfspace_binds: true }
 }
 
 #[cfg(test)]
@@ -187,6 +313,60 @@ mod tests {
     }
 
     #[test]
+    fn holding_spends_the_rate_budget_on_the_guard_first() {
+        use crate::controller::test_support::{panda, random_q};
+        use nscbf_model::RobotData;
+        let model = panda();
+        let mut data = RobotData::new(&model);
+        let limit = model.qd_max() * 0.95;
+        let guard = JointSpeedGuard::new(limit, 0.95 * 1.7, 20.0);
+        let mut l = panda_limiter();
+        let mut rng = StdRng::seed_from_u64(23);
+        let (mut held, mut starved) = (0, 0);
+        for _ in 0..3000 {
+            let q = random_q(&model, &mut rng);
+            let qd = Vec7::from_fn(|i, _| rng.random_range(-1.0..1.0) * limit[i]);
+            model.update(&mut data, &q, &qd);
+            let m_inv = data.mass.cholesky().unwrap().inverse();
+            let c_qd = data.coriolis * qd;
+            let tip = TipMotion::of(&data, &qd);
+            let in_joint_bounds = |tau: &Vec7, tol: f64| {
+                let a = m_inv * (tau - data.gravity - c_qd);
+                (0..7).all(|i| {
+                    let (lo, hi) = ((-20.0 * (limit[i] + qd[i])).min(0.0), (20.0 * (limit[i] - qd[i])).max(0.0));
+                    a[i] >= lo - tol * (1.0 + a[i].abs()) && a[i] <= hi + tol * (1.0 + a[i].abs())
+                })
+            };
+            // a last command near what the laws asked a tick ago, and a request far from it (a stiff task)
+            let last = data.gravity + data.mass * Vec7::from_fn(|_, _| rng.random_range(-10.0..10.0)) + c_qd;
+            l.reset(&last);
+            let last = *l.last();
+            let request = last + Vec7::from_fn(|_, _| rng.random_range(-40.0..40.0));
+            // apply_holding with hold = last is apply, bit for bit
+            assert_eq!(l.apply_holding(&request, &last), l.apply(&request));
+            let g_req = guard.apply(&(request - data.gravity), &qd, &data.mass, &m_inv, &c_qd, &tip);
+            let target = request + g_req.correction;
+            let hold = last + guard.apply(&(last - data.gravity), &qd, &data.mass, &m_inv, &c_qd, &tip).correction;
+            let r = l.apply_holding(&target, &hold);
+            for i in 0..7 {
+                assert!(r.tau[i].abs() <= l.tau_limit[i] * (1.0 + 1e-12));
+                assert!((r.tau[i] - last[i]).abs() <= l.max_step * (1.0 + 1e-9), "joint {i} changed by {}", r.tau[i] - last[i]);
+            }
+            let saturated = |t: &Vec7| (0..7).any(|i| t[i].abs() > l.tau_limit[i]);
+            if (hold - last).amax() <= l.max_step && !saturated(&hold) && !saturated(&target) {
+                held += 1;
+                // both ends inside the guard's bounds, so is the result (up to the projection's rounding)
+                assert!(in_joint_bounds(&r.tau, 1e-6), "the held command leaves the joint bounds");
+                // the plain limiter applied to the guarded request alone does not keep them in general
+                if !in_joint_bounds(&l.apply(&target).tau, 1e-2) {
+                    starved += 1;
+                }
+            }
+        }
+        assert!(held > 1000 && starved > 100, "{held} held, {starved} where apply alone starved the guard: the sample tests little");
+    }
+
+    #[test]
     fn speed_guard_bounds_the_model_acceleration_and_leaves_the_rest() {
         use crate::controller::test_support::{panda, random_q};
         use nscbf_model::RobotData;
@@ -194,7 +374,10 @@ mod tests {
         let mut data = RobotData::new(&model);
         let limit = model.qd_max() * 0.95;
         let rate = 20.0;
-        let guard = JointSpeedGuard::new(limit, rate);
+        // Without a tip limit the guard is the joint-wise clamp; so it is with the Panda's 1.7 m/s wherever the
+        // tip stays below 0.95 of it, which is checked on the same sample.
+        let guard = JointSpeedGuard::new(limit, f64::INFINITY, rate);
+        let with_tip = JointSpeedGuard::new(limit, 0.95 * 1.7, rate);
         let mut rng = StdRng::seed_from_u64(21);
         let (mut bound, mut passed) = (0, 0);
         for _ in 0..2000 {
@@ -206,7 +389,13 @@ mod tests {
             let c_qd = data.coriolis * qd;
             // torques asking for accelerations of up to 30 rad/s^2, against bounds of ~4 .. 90 rad/s^2
             let tau = data.mass * Vec7::from_fn(|_, _| rng.random_range(-30.0..30.0)) + c_qd;
-            let g = guard.apply(&tau, &qd, &data.mass, &m_inv, &c_qd);
+            let tip = TipMotion::of(&data, &qd);
+            let g = guard.apply(&tau, &qd, &data.mass, &m_inv, &c_qd, &tip);
+            let v = tip.velocity.norm();
+            let a_tip = |tau: &Vec7| tip.velocity.dot(&(tip.jacobian * (m_inv * (tau - c_qd)) + tip.bias_acceleration)) / v;
+            if a_tip(&(tau + g.correction)) <= rate * (0.95 * 1.7 - v) {
+                assert_eq!(with_tip.apply(&tau, &qd, &data.mass, &m_inv, &c_qd, &tip), g);
+            }
             let a = m_inv * (tau - c_qd);
             let a_new = m_inv * (tau + g.correction - c_qd);
             let mut clamped = 0;
@@ -232,5 +421,127 @@ mod tests {
             }
         }
         assert!(bound > 200 && passed > 200, "{bound} bound, {passed} passed: the sample tests little");
+    }
+
+    /// A random box lo <= 0 <= hi (the guard's bounds always contain 0), a point a and a half-space w.x <= b.
+    fn random_instance(rng: &mut StdRng) -> (Vec7, Vec7, Vec7, Vec7, f64) {
+        let lo = Vec7::from_fn(|_, _| -rng.random_range(0.0..5.0));
+        let hi = Vec7::from_fn(|_, _| rng.random_range(0.0..5.0));
+        let a = Vec7::from_fn(|_, _| rng.random_range(-8.0..8.0));
+        // some w with zero entries (joints that do not move the tip)
+        let w = Vec7::from_fn(|_, _| if rng.random_range(0.0..1.0) < 0.2 { 0.0 } else { rng.random_range(-1.0..1.0) });
+        let b = rng.random_range(-6.0..6.0);
+        (a, lo, hi, w, b)
+    }
+
+    #[test]
+    fn box_halfspace_projection_is_the_nearest_feasible_point() {
+        // The projection x of a onto a convex set C is characterised by (a - x).(y - x) <= 0 for every y in C.
+        // Checked against feasible points that do not come from the algorithm: the box's vertices inside the
+        // half-space, and random box points inside it; where the half-space misses the box (no such point), x
+        // must be the box's minimiser of w.x.
+        let mut rng = StdRng::seed_from_u64(5);
+        let (mut binds, mut misses, mut free) = (0, 0, 0);
+        for _ in 0..3000 {
+            let (a, lo, hi, w, b) = random_instance(&mut rng);
+            let p = project_box_halfspace(&a, &lo, &hi, &w, b);
+            let x = p.a;
+            let tol = 1e-9;
+            assert!((0..7).all(|i| x[i] >= lo[i] - tol && x[i] <= hi[i] + tol), "{x} outside the box");
+            let min_wx: f64 = (0..7).map(|i| (w[i] * lo[i]).min(w[i] * hi[i])).sum();
+            if min_wx > b {
+                misses += 1;
+                assert!(p.halfspace_binds && (w.dot(&x) - min_wx).abs() <= tol, "not the box's least w.x");
+                continue;
+            }
+            assert!(w.dot(&x) <= b + tol, "w.x = {} > b = {b}", w.dot(&x));
+            let clamped = a.zip_zip_map(&lo, &hi, |v, l, h| v.clamp(l, h));
+            if w.dot(&clamped) <= b {
+                free += 1;
+                assert!(!p.halfspace_binds && x == clamped);
+            } else {
+                binds += 1;
+                assert!(p.halfspace_binds && (w.dot(&x) - b).abs() <= tol, "the bound binds but w.x - b = {}", w.dot(&x) - b);
+            }
+            let mut feasible = Vec::new();
+            for mask in 0..128u32 {
+                let v = Vec7::from_fn(|i, _| if mask >> i & 1 == 1 { hi[i] } else { lo[i] });
+                if w.dot(&v) <= b {
+                    feasible.push(v);
+                }
+            }
+            for _ in 0..300 {
+                let y = Vec7::from_fn(|i, _| rng.random_range(lo[i]..=hi[i]));
+                if w.dot(&y) <= b {
+                    feasible.push(y);
+                }
+            }
+            for y in &feasible {
+                assert!((a - x).dot(&(y - x)) <= 1e-8 * (1.0 + (a - x).norm() * (y - x).norm()), "{y} is nearer to {a} than {x}");
+            }
+        }
+        assert!(binds > 500 && misses > 50 && free > 500, "{binds} bind, {misses} miss, {free} free: the sample tests little");
+    }
+
+    #[test]
+    fn speed_guard_bounds_the_tip_speed_rate() {
+        use crate::controller::test_support::{panda, random_q};
+        use nscbf_model::RobotData;
+        let model = panda();
+        let mut data = RobotData::new(&model);
+        let (limit, rate, tip_limit) = (model.qd_max() * 0.95, 20.0, 0.95 * 1.7);
+        let guard = JointSpeedGuard::new(limit, tip_limit, rate);
+        let mut rng = StdRng::seed_from_u64(22);
+        let (mut tip_bound, mut tried) = (0, 0);
+        for _ in 0..100_000 {
+            let q = random_q(&model, &mut rng);
+            let qd = Vec7::from_fn(|i, _| rng.random_range(-0.9..0.9) * limit[i]);
+            model.update(&mut data, &q, &qd);
+            let tip = TipMotion::of(&data, &qd);
+            let v = tip.velocity.norm();
+            if !(1.2..2.0).contains(&v) {
+                continue; // tip speeds around the limit only
+            }
+            tried += 1;
+            let m_inv = data.mass.cholesky().unwrap().inverse();
+            let c_qd = data.coriolis * qd;
+            let tau = data.mass * Vec7::from_fn(|_, _| rng.random_range(-30.0..30.0)) + c_qd;
+            let g = guard.apply(&tau, &qd, &data.mass, &m_inv, &c_qd, &tip);
+            let a_new = m_inv * (tau + g.correction - c_qd);
+            // d|v|/dt by a finite difference of the tip velocity along the corrected acceleration (qd + h a,
+            // q + h qd): independent of the Jacobian-rate term the guard uses.
+            let h = 1e-7;
+            let vel_at = |q: &Vec7, qd: &Vec7, data: &mut RobotData| {
+                model.update_kinematics(data, q);
+                (data.jacobian.fixed_rows::<3>(0) * qd).norm()
+            };
+            let mut scratch = RobotData::new(&model);
+            let dv = (vel_at(&(q + qd * h), &(qd + a_new * h), &mut scratch) - vel_at(&(q - qd * h), &(qd - a_new * h), &mut scratch)) / (2.0 * h);
+            let bound = (rate * (tip_limit - v)).max(0.0);
+            let joints_ok = (0..7).all(|i| {
+                let (lo, hi) = ((-rate * (limit[i] + qd[i])).min(0.0), (rate * (limit[i] - qd[i])).max(0.0));
+                a_new[i] >= lo - 1e-9 * (1.0 + a_new[i].abs()) && a_new[i] <= hi + 1e-9 * (1.0 + a_new[i].abs())
+            });
+            assert!(joints_ok, "a joint left its bound: {a_new}");
+            let a0 = m_inv * (tau - c_qd);
+            let dv0 = tip.velocity.dot(&(tip.jacobian * a0 + tip.bias_acceleration)) / v;
+            if dv0 > bound + 1e-9 {
+                tip_bound += 1;
+            }
+            let min_wx: f64 = {
+                let w = tip.jacobian.transpose() * (tip.velocity / v);
+                (0..7)
+                    .map(|i| {
+                        let (lo, hi) = ((-rate * (limit[i] + qd[i])).min(0.0), (rate * (limit[i] - qd[i])).max(0.0));
+                        (w[i] * lo).min(w[i] * hi)
+                    })
+                    .sum::<f64>()
+                    + tip.velocity.dot(&tip.bias_acceleration) / v
+            };
+            if min_wx <= bound {
+                assert!(dv <= bound + 1e-4 * (1.0 + dv.abs()), "d|v|/dt = {dv} > {bound} at |v| = {v}");
+            }
+        }
+        assert!(tried > 1000 && tip_bound > 300, "only {tip_bound} of {tried} states needed the tip's bound");
     }
 }

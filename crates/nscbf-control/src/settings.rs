@@ -93,6 +93,7 @@ pub struct ControllerSettings {
     speed_guard: bool,
     speed_guard_fraction: f64,
     speed_guard_rate: f64,
+    tip_speed_max: f64,
     safety: SafetySettings,
 }
 
@@ -142,6 +143,7 @@ impl Default for ControllerSettings {
             speed_guard: true,
             speed_guard_fraction: 0.95,
             speed_guard_rate: 20.0,
+            tip_speed_max: 1.7,
             safety: SafetySettings::default(),
         }
     }
@@ -229,6 +231,7 @@ impl ControllerSettings {
             return Err(SettingsError::new("speed_guard_fraction", format!("must be in (0, 1], got {f:?}")));
         }
         positive("speed_guard_rate", self.speed_guard_rate)?;
+        positive("tip_speed_max", self.tip_speed_max)?;
         self.safety
             .validate()
             .map_err(|e| SettingsError::new(format!("safety.{}", e.key), e.reason))
@@ -302,6 +305,10 @@ impl ControllerSettings {
     /// exponentially at this rate.
     pub fn speed_guard_rate(&self) -> f64 {
         self.speed_guard_rate
+    }
+    /// The tip's linear speed limit (m/s); the guard holds the tip below `speed_guard_fraction` of it.
+    pub fn tip_speed_max(&self) -> f64 {
+        self.tip_speed_max
     }
     /// The safety layer's settings (`[controller.safety]`).
     pub fn safety(&self) -> &SafetySettings {
@@ -433,6 +440,14 @@ impl ControllerSettingsBuilder {
         self.inner.speed_guard_rate = r;
         self
     }
+    /// Default 1.7 m/s, the Panda's translational Cartesian speed limit (docs/panda.md): with the guard on,
+    /// the tip's predicted d|v|/dt is bounded like each joint's, so that no law drives the tip past
+    /// `speed_guard_fraction` of it (a stiff task toward a far reference would, with every joint within its
+    /// own limit). The Panda's rotational limit (2.5 rad/s) is not guarded.
+    pub fn tip_speed_max(mut self, v: f64) -> Self {
+        self.inner.tip_speed_max = v;
+        self
+    }
     /// Default: the safety layer's defaults.
     pub fn safety(mut self, s: SafetySettings) -> Self {
         self.inner.safety = s;
@@ -522,6 +537,7 @@ mod tests {
         assert_eq!(err(r#"{"speed_guard_fraction": 1.2}"#).key, "speed_guard_fraction");
         assert_eq!(err(r#"{"speed_guard_fraction": 0}"#).key, "speed_guard_fraction");
         assert_eq!(err(r#"{"speed_guard_rate": -1}"#).key, "speed_guard_rate");
+        assert_eq!(err(r#"{"tip_speed_max": 0}"#).key, "tip_speed_max");
         assert_eq!(err(r#"{"safety": {"fallback_min_gain": 1.5}}"#).key, "safety.fallback_min_gain");
         assert_eq!(err(r#"{"safety": {"fallback_min_gain": -0.1}}"#).key, "safety.fallback_min_gain");
         assert_eq!(err(r#"{"speed_guard": "on"}"#).key, "speed_guard");
