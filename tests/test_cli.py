@@ -228,7 +228,7 @@ def test_episode_warnings_name_what_went_wrong() -> None:
     w = "\n".join(episode_warnings(m))
     assert "3 ticks (up to 1.20 x qd_max; 1 reflex events)" in w
     assert "not restored by the end (k at 50 % of nominal)" in w
-    assert "speed guard held a joint on 40 ticks (0.040 s)" in w
+    assert "speed guard held a joint or the tip on 40 ticks (0.040 s)" in w
     assert "fallback acted for 0.250 s (250 ticks)" in w
     assert "12.0 mm from no_qp at t = 2.500 s (cause: fallback)" in w
     assert episode_warnings({"duration_s": 1.0, "steps": 1000, "stiffness_restored_t": 0.0}) == []

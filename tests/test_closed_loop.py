@@ -174,16 +174,16 @@ def test_speed_guard_holds_qd_max_through_a_near_singular_posture() -> None:
 
 
 def test_speed_guard_holds_the_tip_speed_toward_a_far_reference(tmp_path: Path) -> None:
-    """A waypoint 0.52 m away (up, back and sideways, clear of the table) reached in 0.1 s at default
-    gains: in MuJoCo (the tip speed of its true tip positions) the joints' speeds add up to more than the
-    Panda's 1.7 m/s without the tip's bound; with it (the default) the tip stays within the guard's 0.95 x
-    1.7 m/s and every joint within 0.95 qd_max, in both variants, and the tip still arrives. (Far steps
-    down or out of reach make the arm strike the table or a joint's mechanical limit, whose impulse no
-    command bounds.)"""
+    """A waypoint 0.52 m away (up, back and sideways, clear of the table) reached in 0.1 s with a stiffer
+    task (1500 N/m, as a user may set it): in MuJoCo (the tip speed of its true tip positions) the joints'
+    speeds add up to more than the Panda's 1.7 m/s without the tip's bound; with it (the default) the tip
+    stays within the guard's 0.95 x 1.7 m/s and every joint within 0.95 qd_max, in both variants, and the
+    tip still arrives."""
     q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
     probe = scn.load(scenario_file(tmp_path, q0=q0, duration=0.1, task=""))
     goal = np.asarray(scn.load_model(probe).pose(q0))[:3, 3] + [-0.3, 0.3, 0.3]
     path = scenario_file(tmp_path, q0=q0, duration=2.0, task=f"{{ t = 0.1, position = {goal.tolist()} }}", name="far")
+    path.write_text(path.read_text().replace("[controller]\n", "[controller]\ncartesian_stiffness = [1500.0, 1500.0, 1500.0, 50.0, 50.0, 50.0]\n"))
     sc = scn.load(path)
     off = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), tip_speed_max=1e3))
     unbounded = runner.run_variants(off, ["no_qp"], None, progress=False, record=False)[0].metrics
@@ -196,6 +196,33 @@ def test_speed_guard_holds_the_tip_speed_toward_a_far_reference(tmp_path: Path) 
         assert m["tip_speed_max_m_s"] <= 0.95 * 1.7 * 1.01
         assert m["qd_limit_ratio_max"] <= 0.95 * 1.01
         assert m["task_error_final_m"] < 0.005
+
+
+def test_speed_guard_keeps_the_joints_off_their_mechanical_stops(tmp_path: Path) -> None:
+    """The hand turned 2.4 rad about its axis: joint 7 (at 0.8 rad, limit 2.8973) would have to pass its
+    limit. In MuJoCo (its true joint positions, whose limits are the plant's stops) the unguarded command
+    drives joint 7 into the stop, which `nscbf run` warns about; with the guard (the default) every joint
+    stays the margin (0.03 rad) inside its limits, within 0.95 qd_max."""
+    from nscbf.cli import episode_warnings
+
+    q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
+    probe = scn.load(scenario_file(tmp_path, q0=q0, duration=0.1, task=""))
+    pose0 = np.asarray(scn.load_model(probe).pose(q0))
+    r = pose0[:3, :3] @ np.array([[np.cos(2.4), -np.sin(2.4), 0], [np.sin(2.4), np.cos(2.4), 0], [0, 0, 1]])
+    rpy = [float(np.arctan2(r[2, 1], r[2, 2])), float(-np.arcsin(r[2, 0])), float(np.arctan2(r[1, 0], r[0, 0]))]
+    path = scenario_file(tmp_path, q0=q0, duration=3.0, name="turn",
+                         task=f"{{ t = 0.5, position = {pose0[:3, 3].tolist()}, rpy = {rpy} }}")
+    sc = scn.load(path)
+    off = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), speed_guard=False))
+    unguarded = runner.run_variants(off, ["no_qp"], None, progress=False, record=False)[0].metrics
+    guarded = runner.run_variants(sc, ["no_qp"], None, progress=False, record=False)[0].metrics
+    print(f"\nclosest approach to a joint limit: {unguarded['q_limit_margin_min_rad']:.4f} rad unguarded, "
+          f"{guarded['q_limit_margin_min_rad']:.4f} rad guarded")
+    assert unguarded["q_limit_violation_ticks"] > 0 and unguarded["q_limit_margin_min_rad"] < 0
+    assert any("beyond its position limit" in w for w in episode_warnings(unguarded))
+    assert guarded["q_limit_violation_ticks"] == 0 and guarded["q_limit_margin_min_rad"] >= 0.03 - 0.005
+    assert not any("beyond its position limit" in w for w in episode_warnings(guarded))
+    assert guarded["qd_limit_ratio_max"] <= 0.95 * 1.01 and guarded["contacts"] == 0
 
 
 def test_join_boxes_tank_stays_above_delta(join_boxes) -> None:

@@ -126,6 +126,30 @@ def test_speed_violations_are_counted_as_reflex_events() -> None:
     assert m["qd_limit_ratio_max"] == pytest.approx(3.0 / 2.175)
 
 
+def test_joint_position_limit_margin_and_violations() -> None:
+    """q of series(): joint j at linspace(0, 1, 7)[j] (1 - t), so joint 6 falls from 1.0 to ~0.001. With
+    q_max = 0.9 on joint 6 it starts 0.1 rad beyond (ticks with t < 0.1 beyond it); with q_min = 0.2 on it,
+    it ends 0.199 rad below that. The margin is the smallest distance to either limit over all joints
+    (negative: beyond), at its first tick; without limits the metrics are left out."""
+    s = series()
+    kw = dict(a_br=1.0, safety_distance=np.array([0.3, 0.3]), q_mid=np.zeros(7), dt=DT, tank_delta=0.01,
+              qd_max=np.full(7, 2.0))
+    assert "q_limit_margin_min_rad" not in compute_metrics(s, **kw)
+    q_min, q_max = np.full(7, -3.0), np.full(7, 3.0)
+    q_max[6] = 0.9
+    m = compute_metrics(s, **kw, q_min=q_min, q_max=q_max)
+    assert m["q_limit_margin_min_rad"] == pytest.approx(-0.1) and m["q_limit_margin_min_t"] == 0.0
+    expected = int(np.count_nonzero(s["q"][:, 6] > 0.9))
+    assert expected == 100 and m["q_limit_violation_ticks"] == expected
+    q_max[6], q_min[6] = 3.0, 0.2
+    m = compute_metrics(s, **kw, q_min=q_min, q_max=q_max)
+    assert m["q_limit_margin_min_rad"] == pytest.approx(s["q"][-1, 6] - 0.2) and m["q_limit_margin_min_t"] == s["t"][-1]
+    assert m["q_limit_violation_ticks"] == int(np.count_nonzero(s["q"][:, 6] < 0.2))
+    q_min[6] = -3.0
+    m = compute_metrics(s, **kw, q_min=q_min, q_max=q_max)
+    assert m["q_limit_violation_ticks"] == 0 and m["q_limit_margin_min_rad"] == pytest.approx(2.0)
+
+
 def deviation(a: dict, b: dict) -> dict:
     """deviation_metrics, checked against MainTaskDeviation fed the same ticks in chunks of 97 (the cause's
     window then spans chunks)."""
@@ -184,7 +208,7 @@ def test_online_metrics_in_chunks_equal_the_whole_series(chunk: int) -> None:
     s.update({"contact_pairs": pairs, "rel_speed": rng.uniform(0, 1, (n, 1, 2)),
               "closing": s["closing"][:, None, :]})
     kw = dict(a_br=2.0, safety_distance=np.array([0.3, 0.3]), q_mid=np.zeros(7), dt=DT, tank_delta=0.01,
-              qd_max=np.full(7, 2.0), parts=["p"])
+              qd_max=np.full(7, 2.0), parts=["p"], q_min=np.full(7, -0.5), q_max=np.full(7, 0.8))
     whole = compute_metrics(s, **kw)
     online = EpisodeMetrics(**kw)
     events = ContactEvents(["p"], ["hand"], ["a", "b"], DT, robot_mass_kg=18.0)

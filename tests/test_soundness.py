@@ -12,16 +12,18 @@ def row(index: int, variant: str, **kw) -> dict:
     base = {"index": index, "variant": variant, "error": None, "h_min": 0.1, "d_min_m": 0.3, "contacts": 0,
             "qd_limit_ratio_max": 0.5, "tip_speed_max_m_s": 0.2, "k_n_final_ratio": 1.0, "d_n_final_ratio": 1.0,
             "qp_infeasible_ticks": 0, "main_task_deviation_m": 0.0, "main_task_deviation_rad": 0.0,
-            "stiffness_release_t": None, "duration_s": 7.0, "stiffness_restore_s": None, "main_task_flag": None}
+            "stiffness_release_t": None, "duration_s": 7.0, "stiffness_restore_s": None, "main_task_flag": None,
+            "q_limit_violation_ticks": 0}
     return {**base, **kw}
 
 
 def test_criteria_count_pairs_contacts_and_restoration(tmp_path: Path) -> None:
     rows = [
         row(0, "no_qp"), row(0, "ns_qp", h_min=0.05, d_min_m=0.29),  # worse on both -> counted
-        row(1, "no_qp", contacts=5, qd_limit_ratio_max=2.0), row(1, "ns_qp", contacts=5, qd_limit_ratio_max=1.5,
-                                                                  main_task_deviation_m=0.01, main_task_flag="contact"),
-        row(2, "no_qp"), row(2, "ns_qp", stiffness_release_t=2.0, stiffness_restore_s=3.0, k_n_final_ratio=0.5),
+        row(1, "no_qp", contacts=5, qd_limit_ratio_max=2.0, q_limit_violation_ticks=3),
+        row(1, "ns_qp", contacts=5, qd_limit_ratio_max=1.5, main_task_deviation_m=0.01, main_task_flag="contact"),
+        row(2, "no_qp"), row(2, "ns_qp", stiffness_release_t=2.0, stiffness_restore_s=3.0, k_n_final_ratio=0.5,
+                             q_limit_violation_ticks=1),
         row(3, "no_qp"), row(3, "ns_qp", stiffness_release_t=2.0, stiffness_restore_s=0.5, main_task_deviation_m=0.003),
         row(4, "no_qp", error="boom"), row(4, "ns_qp"),  # not a pair
         row(5, "no_qp"), row(5, "ns_qp", stiffness_release_t=6.5, k_n_final_ratio=0.2),  # the head never left
@@ -39,6 +41,10 @@ def test_criteria_count_pairs_contacts_and_restoration(tmp_path: Path) -> None:
     assert c["ns_qp: deviation > 5 mm"].startswith("1 / 5")
     assert c["ns_qp: deviation > 5 mm, episodes without contact"].startswith("0 / 4")
     assert c["  of which flagged, by cause"] == "contact: 1"
+    assert c["ns_qp: a joint beyond its position limit"].startswith("1 / 5")
+    assert c["ns_qp: a joint beyond its position limit, episodes without contact"].startswith("1 / 4")
+    assert c["no_qp: a joint beyond its position limit"].startswith("1 / 5")
+    assert c["no_qp: a joint beyond its position limit, episodes without contact"].startswith("0 / 4")
 
 
 def test_cli_refuses_a_folder_without_results(tmp_path: Path, capsys) -> None:

@@ -62,6 +62,8 @@ BASELINE_TOLERANCES: dict[str, tuple[float, float]] = {
 
 #: Upper limits every episode must respect: |qd_i| <= qd_max,i, and the Panda's 1.7 m/s Cartesian limit.
 INVARIANT_LIMITS: dict[str, float] = {"qd_limit_ratio_max": 1.0, "tip_speed_max_m_s": 1.7}
+#: Lower limits every episode must respect: no joint beyond its position limit (in MuJoCo, in the stop).
+INVARIANT_FLOORS: dict[str, float] = {"q_limit_margin_min_rad": 0.0}
 
 OPS: dict[str, Callable[[float, float], bool]] = {
     ">=": operator.ge, "<=": operator.le, ">": operator.gt, "<": operator.lt, "==": operator.eq, "!=": operator.ne,
@@ -217,6 +219,10 @@ def compare(p: Plan, metrics: dict[str, dict[str, Any]], baseline: dict[str, dic
             if metric in m:
                 rows.append(Row(p.name, v, metric, f"<= {_fmt(limit)}", _fmt(m[metric]), _fmt(m[metric] - limit),
                                 m[metric] <= limit))
+        for metric, floor in INVARIANT_FLOORS.items():
+            if metric in m:
+                rows.append(Row(p.name, v, metric, f">= {_fmt(floor)}", _fmt(m[metric]), _fmt(m[metric] - floor),
+                                m[metric] >= floor))
         for metric, cond in p.expect[v].items():
             got = m.get(metric, _MISSING)
             if got is _MISSING:

@@ -164,17 +164,22 @@ TTC_HORIZON_S = 10.0
 
 
 def episode_warnings(m: dict[str, Any]) -> list[str]:
-    """What the user must not miss in one episode's metrics (docs/metrics.md): speed limit violations,
-    reflexes, the speed guard acting, unrestored stiffness, time in the fallback, a flagged main-task
-    deviation, contacts."""
+    """What the user must not miss in one episode's metrics (docs/metrics.md): speed and position limit
+    violations, reflexes, the speed guard acting, unrestored stiffness, time in the fallback, a flagged
+    main-task deviation, contacts."""
     out = []
     dt = m["duration_s"] / m["steps"] if m.get("steps") else 0.0
     if m.get("qd_limit_violation_ticks"):
         out.append(f"joint speed above the Panda's limit on {m['qd_limit_violation_ticks']} ticks "
                    f"(up to {m['qd_limit_ratio_max']:.2f} x qd_max; {m.get('speed_reflex_events', 0)} reflex events)")
     if m.get("speed_guard_ticks"):
-        out.append(f"the joint speed guard held a joint on {m['speed_guard_ticks']} ticks ({m['speed_guard_ticks'] * dt:.3f} s): "
-                   "the laws asked for more joint speed than the guard's limit, and the task lagged instead")
+        out.append(f"the speed guard held a joint or the tip on {m['speed_guard_ticks']} ticks ({m['speed_guard_ticks'] * dt:.3f} s): "
+                   "the laws asked for more speed than the guard's limits (or a joint neared its position limit), "
+                   "and the task lagged instead")
+    if m.get("q_limit_violation_ticks"):
+        out.append(f"a joint beyond its position limit (in the mechanical stop) on {m['q_limit_violation_ticks']} ticks "
+                   f"(by up to {-m['q_limit_margin_min_rad']:.4f} rad at t = {m['q_limit_margin_min_t']:.3f} s; "
+                   "the Panda's reflex would stop the robot)")
     if m.get("tip_speed_violation_ticks"):
         out.append(f"tip speed above 1.7 m/s on {m['tip_speed_violation_ticks']} ticks "
                    f"(up to {m['tip_speed_max_m_s']:.2f} m/s)")

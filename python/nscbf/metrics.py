@@ -131,10 +131,14 @@ class EpisodeMetrics:
     series, so an episode's memory does not grow with its length. Arguments as compute_metrics'."""
 
     def __init__(self, *, a_br: float, safety_distance: F64, q_mid: F64, dt: float, tank_delta: float,
-                 qd_max: F64, parts: list[str] | None = None, links: list[str] | None = None) -> None:
+                 qd_max: F64, parts: list[str] | None = None, links: list[str] | None = None,
+                 q_min: F64 | None = None, q_max: F64 | None = None) -> None:
         self.a_br, self.dt, self.tank_delta = a_br, dt, tank_delta
         self.safety_distance = np.asarray(safety_distance, dtype=float)
         self.q_mid, self.qd_max = np.asarray(q_mid, dtype=float), np.asarray(qd_max, dtype=float)
+        # the joints' position limits (None: not known, e.g. a recording made before they were stored)
+        self.q_limits = None if q_min is None or q_max is None else (np.asarray(q_min, float), np.asarray(q_max, float))
+        self.q_margin = _ArgMin()
         self.parts = parts
         self.n = 0
         self.t_last = 0.0
@@ -173,6 +177,12 @@ class EpisodeMetrics:
             self._final[key] = float(v[-1])
         self.q_mid_sum += float(q_mid_dist.sum())
         self._bump("qd_ratio", qd_ratio.max())
+        if self.q_limits is not None:
+            q_lo, q_hi = self.q_limits
+            margin = np.minimum(series["q"] - q_lo[None, :], q_hi[None, :] - series["q"]).min(axis=1)
+            i = int(np.argmin(margin))
+            self.q_margin.offer(margin[i], float(t[i]))
+            self._add_count("q_limit", margin < 0.0)
         tip = np.asarray(series["tip_position"], dtype=float)
         if "tip" in self._prev:
             tip = np.vstack([self._prev["tip"], tip])
@@ -307,6 +317,10 @@ class EpisodeMetrics:
             "speed_reflex_events": self.runs["over"].count,
             "tip_speed_violation_ticks": c.get("tip_speed_violation", 0),
         }
+        if self.q_limits is not None:
+            out["q_limit_margin_min_rad"] = self.q_margin.value
+            out["q_limit_margin_min_t"] = self.q_margin.at
+            out["q_limit_violation_ticks"] = c.get("q_limit", 0)
         if self.stiffness:
             out.update(self._stiffness_result())
         if self.manipulability_min is not None:
@@ -351,13 +365,16 @@ def compute_metrics(
     qd_max: F64,
     parts: list[str] | None = None,
     links: list[str] | None = None,
+    q_min: F64 | None = None,
+    q_max: F64 | None = None,
 ) -> dict[str, Any]:
     """Metrics of one episode (without identity keys such as scenario/variant/wall_s, which the
     runner adds). safety_distance: (P, L) or (L,) D_s,i = r_link,i + r_o; q_mid: (7,); tank_delta: the
-    tank's floor; qd_max: (7,) the Panda's joint speed limits; parts: the part names (default "0", "1", ...).
-    The whole series at once through EpisodeMetrics (the runner feeds it chunk by chunk)."""
+    tank's floor; qd_max: (7,) the Panda's joint speed limits; parts: the part names (default "0", "1", ...);
+    q_min, q_max: (7,) the joints' position limits (both or neither; without them the q_limit_* metrics are
+    left out). The whole series at once through EpisodeMetrics (the runner feeds it chunk by chunk)."""
     acc = EpisodeMetrics(a_br=a_br, safety_distance=safety_distance, q_mid=q_mid, dt=dt, tank_delta=tank_delta,
-                         qd_max=qd_max, parts=parts, links=links)
+                         qd_max=qd_max, parts=parts, links=links, q_min=q_min, q_max=q_max)
     acc.add(series)
     return acc.result()
 

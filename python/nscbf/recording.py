@@ -679,8 +679,9 @@ def _metric_parts(rec: Recording) -> list[str]:
 
 
 def metrics_params(rec: Recording) -> dict[str, Any]:
-    """compute_metrics' keyword arguments (a_br, safety_distance, q_mid, dt, tank_delta, qd_max), from the metadata record
-    METRICS_RECORD that the runner writes."""
+    """compute_metrics' keyword arguments (a_br, safety_distance, q_mid, dt, tank_delta, qd_max, and q_min, q_max
+    where the recording has them: those made before did not store the position limits), from the metadata
+    record METRICS_RECORD that the runner writes."""
     md = rec.metadata.get(METRICS_RECORD, {})
     lacking = {"a_br", "safety_distance", "q_mid", "dt", "tank_delta", "qd_max"} - md.keys()
     if lacking:
@@ -689,6 +690,8 @@ def metrics_params(rec: Recording) -> dict[str, Any]:
         return {"a_br": float(md["a_br"]), "safety_distance": np.asarray(json.loads(md["safety_distance"]), float),
                 "q_mid": np.asarray(json.loads(md["q_mid"]), float), "dt": float(md["dt"]),
                 "tank_delta": float(md["tank_delta"]), "qd_max": np.asarray(json.loads(md["qd_max"]), float),
-                "parts": _metric_parts(rec)}
+                "parts": _metric_parts(rec),
+                **({"q_min": np.asarray(json.loads(md["q_min"]), float), "q_max": np.asarray(json.loads(md["q_max"]), float)}
+                   if "q_min" in md and "q_max" in md else {})}
     except (ValueError, TypeError) as e:
         raise RecordingError(f"{rec.path}: metadata {METRICS_RECORD}: {e}") from None

@@ -354,7 +354,9 @@ def metadata(sc: scn.Scenario, variant: str, links: list[str], controller: Any, 
                                                    else safety_distance).tolist()),
                     "q_mid": json.dumps(np.asarray(model.q_mid).tolist()), "dt": repr(sc.dt),
                     "tank_delta": repr(float(settings["safety"]["tank"]["delta"])),
-                    "qd_max": json.dumps(np.asarray(model.qd_max).tolist())},
+                    "qd_max": json.dumps(np.asarray(model.qd_max).tolist()),
+                    "q_min": json.dumps(np.asarray(model.q_min).tolist()),
+                    "q_max": json.dumps(np.asarray(model.q_max).tolist())},
         "scenario": {"file": str(sc.path), "name": sc.name, "seed": str(sc.seed), "toml": sc.text,
                      "duration_s": repr(sc.duration), "control_rate_hz": str(sc.control_rate_hz)},
         "run": {"variant": variant, "nscbf": nscbf.__version__, "mujoco": mujoco.__version__,
@@ -396,7 +398,8 @@ def run_episode(sc: scn.Scenario, variant: str, out_dir: str | Path | None, prog
     estimate_error_max = estimate_age_max = 0.0
     stepper: Any = None
     online = EpisodeMetrics(a_br=a_br, safety_distance=safety_distance, q_mid=np.asarray(model.q_mid), dt=sc.dt,
-                            tank_delta=tank_delta, qd_max=np.asarray(model.qd_max), parts=parts, links=links)
+                            tank_delta=tank_delta, qd_max=np.asarray(model.qd_max), parts=parts, links=links,
+                            q_min=np.asarray(model.q_min), q_max=np.asarray(model.q_max))
     contacts = ContactEvents(parts, [part.region for _, part in sc.parts], links, sc.dt,
                              robot_mass_kg=plant.moving_mass(), payload_kg=sc.plant.payload_mass_kg)
     kept: list[dict[str, np.ndarray]] = []

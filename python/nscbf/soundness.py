@@ -8,6 +8,8 @@ Episodes are paired by index; a pair counts only when both variants ran without 
   in those where the head never touched the robot (the scripted head is a kinematic body: MuJoCo's
   contact pushes the arm as hard as it takes, which no controller setting can bound);
 - tip speed: episodes with tip_speed_max_m_s > 1.7 m/s, per variant, likewise;
+- joint position: episodes with a joint beyond its position limit (q_limit_violation_ticks > 0: in
+  MuJoCo's limit constraint, the mechanical stop), per variant, likewise, where the folder has it;
 - worse than nothing: ns_qp's h_min below no_qp's by more than 0.01 m/s and its d_min_m below no_qp's by
   more than 2 mm;
 - stiffness restored at the end (k and d of ns_qp within 1 % of nominal, k_n_final_ratio/d_n_final_ratio;
@@ -78,6 +80,11 @@ def criteria(folder: Path) -> dict[str, str]:
             out[f"{v}: {label}"] = _pct(sum((_num(x[idx], key) or 0) > limit for x in p), n)
             out[f"{v}: {label}, episodes without contact"] = _pct(sum((_num(x[idx], key) or 0) > limit for x in free),
                                                                   len(free))
+        if p and "q_limit_violation_ticks" in p[0][idx]:
+            beyond = {id(x) for x in p if (_num(x[idx], "q_limit_violation_ticks") or 0) > 0}
+            out[f"{v}: a joint beyond its position limit"] = _pct(len(beyond), n)
+            out[f"{v}: a joint beyond its position limit, episodes without contact"] = _pct(
+                sum(id(x) in beyond for x in free), len(free))
     worse = sum(_num(a, "h_min") < _num(b, "h_min") - 0.01 and _num(a, "d_min_m") < _num(b, "d_min_m") - 0.002
                 for a, b in p)
     out["ns_qp worse than no_qp (h_min by > 0.01 and D_min by > 2 mm)"] = _pct(worse, n)

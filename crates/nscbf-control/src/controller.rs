@@ -8,7 +8,7 @@ use nscbf_model::{Mat7, RobotData, RobotModel, Vec7};
 
 use crate::error::ControlError;
 use crate::impedance::{decoupling_torque, nullspace_torque, pose_error, task_feedforward_torque, task_torque, TaskSpace};
-use crate::limits::{Guarded, JointSpeedGuard, TipMotion, TorqueLimiter};
+use crate::limits::{Guarded, JointSpeedGuard, PositionLimits, TipMotion, TorqueLimiter};
 use crate::nullspace::{null_space, NullSpace, NullSpaceTracker};
 use crate::observer::{MomentumObserver, OBSERVER_GAIN};
 use crate::q_desired::{solve_q_desired, solve_q_desired_reusing, QDesiredEvaluation, QDesiredSolution};
@@ -121,6 +121,12 @@ impl Controller {
             .then(|| {
                 let fraction = settings.speed_guard_fraction();
                 JointSpeedGuard::new(model.qd_max() * fraction, settings.tip_speed_max() * fraction, settings.speed_guard_rate())
+                    .with_position_limits(PositionLimits {
+                        q_min: *model.q_min(),
+                        q_max: *model.q_max(),
+                        margin: settings.joint_limit_margin(),
+                        deceleration: settings.joint_limit_deceleration(),
+                    })
             });
         let nominal = NominalTelemetry {
             k_n: settings.nullspace_stiffness(),
@@ -259,7 +265,7 @@ impl Controller {
         let tip = TipMotion::of(data, qd);
         let guarded = self
             .speed_guard
-            .map(|g| g.apply(&(tau_motion + tau_ext), qd, &data.mass, &mass_inv, &data.coriolis_qd, &tip))
+            .map(|g| g.apply(&(tau_motion + tau_ext), q, qd, &data.mass, &mass_inv, &data.coriolis_qd, &tip))
             .unwrap_or(Guarded { correction: Vec7::zeros(), guarded: 0 });
         // The torque the arm keeps under the rate limit is last tick's, whose acceleration at this state may
         // already break the guard's bounds (they tighten as a joint speeds up): bring it inside them first,
@@ -267,12 +273,15 @@ impl Controller {
         let hold = match &self.speed_guard {
             Some(g) => {
                 let last = *self.limiter.last();
-                let held = g.apply(&(last - data.gravity + tau_ext), qd, &data.mass, &mass_inv, &data.coriolis_qd, &tip);
+                let held = g.apply(&(last - data.gravity + tau_ext), q, qd, &data.mass, &mass_inv, &data.coriolis_qd, &tip);
                 last + held.correction
             }
             None => *self.limiter.last(),
         };
-        let limited = self.limiter.apply_holding(&(tau_motion + guarded.correction + data.gravity), &hold);
+        // Where the guard binds, the saturation scales the request too: clipping it joint by joint would undo
+        // the guard's coupled correction.
+        let binds = guarded.guarded > 0 || hold != *self.limiter.last();
+        let limited = self.limiter.apply_holding(&(tau_motion + guarded.correction + data.gravity), &hold, binds);
         finite_computed("commanded torque", limited.tau.as_slice(), t)?;
 
         // Commit the tick.
@@ -782,6 +791,45 @@ mod tests {
         assert!(joint_peak[1] <= 0.95 * 1.01, "with the tip's bound a joint reached {} x qd_max", joint_peak[1]);
         assert!(peak[0] > 1.7, "the case does not exceed 1.7 m/s without the tip's bound ({})", peak[0]);
         assert!(peak[1] <= 0.95 * 1.7 * 1.01, "with the tip's bound: {} m/s", peak[1]);
+    }
+
+    #[test]
+    fn speed_guard_stops_every_joint_before_its_position_limit() {
+        // The hand turned 2.4 rad about its axis: joint 7 (at 0.8 rad, limit 2.8973) would have to pass its
+        // limit. The rigid-body simulation here has no mechanical stop; with the guard (the default) every
+        // joint stays inside its limits by the margin (to a few mrad) and within 0.95 qd_max, without it
+        // joint 7 passes the limit.
+        let q0 = Vec7::from_column_slice(&[0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8]);
+        let mut worst = [f64::INFINITY; 2]; // smallest distance to a limit (negative: beyond)
+        let mut fastest = [0.0f64; 2];
+        for (k, guard) in [false, true].into_iter().enumerate() {
+            let settings = ControllerSettings::builder().variant(Variant::NoQp).speed_guard(guard).build().unwrap();
+            let mut c = Controller::new(panda(), settings, 1e-3).unwrap();
+            let mut data = RobotData::new(c.model());
+            c.model().update_kinematics(&mut data, &q0);
+            let mut reference = TaskReference::fixed(&data.tip_pose);
+            reference.orientation *= nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 2.4);
+            let model = c.model().clone();
+            let (mut q, mut qd) = (q0, Vec7::zeros());
+            c.reset(&q).unwrap();
+            for i in 0..3000 {
+                let tau = *c.step(&ControlInput { t: i as f64 * 1e-3, q, qd, reference, obstacles: &[] }).unwrap();
+                model.update(&mut data, &q, &qd);
+                let qdd = data.mass.cholesky().unwrap().solve(&(tau - data.coriolis * qd - data.gravity));
+                qd += qdd * 1e-3;
+                q += qd * 1e-3;
+                let margin = (0..7).map(|j| (q[j] - model.q_min()[j]).min(model.q_max()[j] - q[j])).fold(f64::INFINITY, f64::min);
+                worst[k] = worst[k].min(margin);
+                fastest[k] = fastest[k].max((0..7).map(|j| qd[j].abs() / model.qd_max()[j]).fold(0.0, f64::max));
+            }
+        }
+        eprintln!(
+            "closest approach to a joint limit: {:.4} rad without the guard, {:.4} rad with it (|qd| / qd_max {:.2}, {:.3})",
+            worst[0], worst[1], fastest[0], fastest[1]
+        );
+        assert!(worst[0] < 0.0, "the case does not reach a limit without the guard ({})", worst[0]);
+        assert!(worst[1] > 0.03 - 0.005, "with the guard a joint came within {} rad of its limit", worst[1]);
+        assert!(fastest[1] <= 0.95 * 1.01, "with the guard a joint reached {} x qd_max", fastest[1]);
     }
 
     #[test]

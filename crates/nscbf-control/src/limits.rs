@@ -69,35 +69,45 @@ impl TorqueLimiter {
     /// [`TorqueLimiter::apply`] with the rate limit's budget spent on `hold` first: the change from the
     /// last command toward `hold` (a torque the caller needs this tick, here the last command corrected
     /// so that the speed guard's bounds hold at the new state), then as much of the change from `hold`
-    /// toward `tau` (saturated) as the rate limit leaves, scaled by one factor. Where `hold` is the last
-    /// command this is `apply(tau)` exactly. Where `hold` itself needs more than the rate limit, the
-    /// change toward it is scaled down and `tau` gets nothing this tick. Since the result is a convex
-    /// combination of `hold` and saturate(`tau`), a property linear in the torque (the guard's bounds on the
-    /// acceleration) that both have, it has too.
-    pub fn apply_holding(&self, tau: &Vec7, hold: &Vec7) -> Limited {
-        if hold == &self.last {
+    /// toward `tau` as the rate limit leaves, scaled by one factor. With `scale_saturation` the saturation
+    /// too is met by that factor instead of clipping `tau` joint by joint, so that the result is a convex
+    /// combination of `hold` and `tau`: a property linear in the torque that both have (the guard's bounds
+    /// on the acceleration) it has too. Where `hold` is the last command and `scale_saturation` is false this
+    /// is `apply(tau)` exactly. Where `hold` itself needs more than the rate limit, the change toward it is
+    /// scaled down and `tau` gets nothing this tick.
+    pub fn apply_holding(&self, tau: &Vec7, hold: &Vec7, scale_saturation: bool) -> Limited {
+        if hold == &self.last && !scale_saturation {
             return self.apply(tau);
         }
         let saturate = |t: &Vec7| t.zip_map(&self.tau_limit, |x, l| x.clamp(-l, l));
+        let saturated = (0..7).filter(|&i| tau[i].abs() > self.tau_limit[i]).count() as u32;
         let hold = saturate(hold);
         let to_hold = hold - self.last;
         let need = to_hold.amax();
         if need > self.max_step {
             let rate_limited = to_hold.iter().filter(|d| d.abs() > self.max_step).count() as u32;
-            let saturated = (0..7).filter(|&i| tau[i].abs() > self.tau_limit[i]).count() as u32;
-            return Limited { tau: self.last + to_hold * (self.max_step / need), saturated, rate_limited: rate_limited.max(1) };
+            return Limited { tau: self.last + to_hold * (self.max_step / need), saturated, rate_limited };
         }
-        let target = saturate(tau);
-        let saturated = (0..7).filter(|&i| tau[i].abs() > self.tau_limit[i]).count() as u32;
+        let target = if scale_saturation { *tau } else { saturate(tau) };
         let change = target - hold;
-        // Largest s in [0, 1] with |hold + s change - last| <= max_step on every joint (s = 0 satisfies it).
+        // Largest s in [0, 1] with |hold + s change - last| <= max_step (and |hold + s change| <= tau_limit)
+        // on every joint; s = 0 satisfies both.
         let mut scale = 1.0f64;
         let mut rate_limited = 0;
         for i in 0..7 {
+            if change[i] == 0.0 {
+                continue;
+            }
             let room = if change[i] > 0.0 { self.max_step - to_hold[i] } else { self.max_step + to_hold[i] };
-            if change[i] != 0.0 && room < change[i].abs() {
+            if room < change[i].abs() {
                 scale = scale.min(room / change[i].abs());
                 rate_limited += 1;
+            }
+            if scale_saturation {
+                let room = if change[i] > 0.0 { self.tau_limit[i] - hold[i] } else { self.tau_limit[i] + hold[i] };
+                if room < change[i].abs() {
+                    scale = scale.min(room / change[i].abs());
+                }
             }
         }
         Limited { tau: hold + change * scale, saturated, rate_limited }
@@ -134,7 +144,25 @@ pub struct JointSpeedGuard {
     limit: Vec7,
     rate: f64,
     tip_limit: f64,
+    position: Option<PositionLimits>,
 }
+
+/// The joints' position limits as the guard keeps them: each joint may approach `q_max - margin` (and
+/// `q_min + margin`) no faster than it can still brake at `deceleration` before it: its speed toward the
+/// limit is bounded by s(delta) = sqrt(2 deceleration delta), delta the distance left, and that speed bound is
+/// a barrier like the joint's speed limit (with s's own rate of change fed forward, so that a joint riding
+/// the bound brakes at exactly `deceleration`).
+#[derive(Debug, Clone, Copy)]
+pub struct PositionLimits {
+    pub q_min: Vec7,
+    pub q_max: Vec7,
+    pub margin: f64,
+    pub deceleration: f64,
+}
+
+/// Below this braking speed (rad/s) s(delta) is taken as this: the feedforward A / s stays finite at the
+/// margin, where a joint moving on toward the limit gets a braking bound of thousands of rad/s^2.
+const BRAKING_SPEED_FLOOR: f64 = 1e-3;
 
 /// Below this tip speed (m/s) the direction v^ is not defined well enough to bound d|v|/dt; the tip's
 /// bound, tens of m/s^2 there, cannot bind anyway.
@@ -170,16 +198,54 @@ impl JointSpeedGuard {
     /// `limit`: per-joint speed limit (rad/s, > 0); `tip_limit`: the tip's linear speed limit (m/s, > 0;
     /// infinity: none); `rate`: how fast a speed may close its gap to its limit (1/s).
     pub fn new(limit: Vec7, tip_limit: f64, rate: f64) -> Self {
-        Self { limit, rate, tip_limit }
+        Self { limit, rate, tip_limit, position: None }
     }
 
-    /// The correction of `tau` (gravity excluded, the estimated external torque included) at speed `qd`,
+    /// The same guard keeping the joints inside their position limits as well ([`PositionLimits`]).
+    pub fn with_position_limits(self, position: PositionLimits) -> Self {
+        Self { position: Some(position), ..self }
+    }
+
+    /// The acceleration bounds [lo, hi] of every joint at (q, qd); lo <= hi. The speed bounds stop at 0 (a
+    /// joint beyond its speed limit is not braked, see the type's doc); the position bounds brake (a joint
+    /// heading into its limit must stop before it, pushed or not), and win where the two disagree.
+    pub fn bounds(&self, q: &Vec7, qd: &Vec7) -> (Vec7, Vec7) {
+        let mut lo = Vec7::from_fn(|i, _| (-self.rate * (self.limit[i] + qd[i])).min(0.0));
+        let mut hi = Vec7::from_fn(|i, _| (self.rate * (self.limit[i] - qd[i])).max(0.0));
+        if let Some(p) = &self.position {
+            let a = p.deceleration;
+            for i in 0..7 {
+                let s_up = (2.0 * a * (p.q_max[i] - p.margin - q[i]).max(0.0)).sqrt().max(BRAKING_SPEED_FLOOR);
+                let s_lo = (2.0 * a * (q[i] - p.q_min[i] - p.margin).max(0.0)).sqrt().max(BRAKING_SPEED_FLOOR);
+                if s_up < self.limit[i] {
+                    // b = s_up(q) - qd >= 0 with db/dt >= -rate b, ds_up/dt = -(a / s_up) qd
+                    hi[i] = hi[i].min(self.rate * (s_up - qd[i]) - a / s_up * qd[i]);
+                }
+                if s_lo < self.limit[i] {
+                    // b = s_lo(q) + qd >= 0 with db/dt >= -rate b, ds_lo/dt = (a / s_lo) qd
+                    lo[i] = lo[i].max(-self.rate * (s_lo + qd[i]) - a / s_lo * qd[i]);
+                }
+                if lo[i] > hi[i] {
+                    // only where both limits are within reach at once, or a speed bound disagrees: brake
+                    // toward the nearer limit's bound
+                    if s_up <= s_lo {
+                        lo[i] = hi[i];
+                    } else {
+                        hi[i] = lo[i];
+                    }
+                }
+            }
+        }
+        (lo, hi)
+    }
+
+    /// The correction of `tau` (gravity excluded, the estimated external torque included) at (q, qd),
     /// with the mass matrix, its inverse, the Coriolis and centrifugal torque C qd and the tip's motion at
     /// that state.
-    pub fn apply(&self, tau: &Vec7, qd: &Vec7, mass: &Mat7, mass_inv: &Mat7, coriolis_qd: &Vec7, tip: &TipMotion) -> Guarded {
+    #[allow(clippy::too_many_arguments)] // the state and the model's terms at it, all needed, none derivable
+    pub fn apply(&self, tau: &Vec7, q: &Vec7, qd: &Vec7, mass: &Mat7, mass_inv: &Mat7, coriolis_qd: &Vec7, tip: &TipMotion) -> Guarded {
         let a = mass_inv * (tau - coriolis_qd);
-        let lo = Vec7::from_fn(|i, _| (-self.rate * (self.limit[i] + qd[i])).min(0.0));
-        let hi = Vec7::from_fn(|i, _| (self.rate * (self.limit[i] - qd[i])).max(0.0));
+        let (lo, hi) = self.bounds(q, qd);
         let speed = tip.velocity.norm();
         let projected = if speed > TIP_SPEED_FLOOR && self.tip_limit.is_finite() {
             let dir = tip.velocity / speed;
@@ -313,6 +379,45 @@ mod tests {
     }
 
     #[test]
+    fn position_bounds_brake_in_time_and_never_cross() {
+        // A single joint driven at its bound toward the limit (a_i = hi_i every tick, the worst command the
+        // guard lets through) from every speed up to qd_max and every distance: it stops inside the
+        // margin, and braking never needs more than the planned deceleration once on the curve (beyond a
+        // start already inside the braking distance). lo <= hi everywhere.
+        use crate::controller::test_support::panda;
+        let model = panda();
+        let p = PositionLimits { q_min: *model.q_min(), q_max: *model.q_max(), margin: 0.03, deceleration: 5.0 };
+        let guard = JointSpeedGuard::new(model.qd_max() * 0.95, f64::INFINITY, 20.0).with_position_limits(p);
+        let dt = 1e-3;
+        for start in [0.05, 0.2, 0.5, 1.0] {
+            for v0 in [0.0, 0.5, 1.0, 2.0] {
+                let mut q = model.q_mid();
+                q[3] = model.q_max()[3] - start; // the elbow, whose upper limit is the stretched arm
+                let mut qd = Vec7::zeros();
+                qd[3] = v0;
+                for _ in 0..5000 {
+                    let (lo, hi) = guard.bounds(&q, &qd);
+                    assert!((0..7).all(|i| lo[i] <= hi[i]), "lo > hi at q4 = {}, qd4 = {}", q[3], qd[3]);
+                    qd[3] += hi[3] * dt;
+                    q[3] += qd[3] * dt;
+                }
+                let overshoot = q[3] - (model.q_max()[3] - 0.03);
+                // a start inside its braking distance sqrt(v0^2 / 2A) brakes harder than A, still in time
+                assert!(overshoot < 2e-3, "start {start} rad away at {v0} rad/s: {overshoot} rad past the margin");
+                assert!(qd[3].abs() < 1e-2, "not at rest: {} rad/s", qd[3]);
+            }
+        }
+        // a joint inside the margin may not move on toward the limit, and a joint far from its limits is left alone
+        let mut q = model.q_mid();
+        q[3] = model.q_max()[3] - 0.01;
+        let (_, hi) = guard.bounds(&q, &Vec7::zeros());
+        assert!(hi[3] <= 20.0 * BRAKING_SPEED_FLOOR + 1e-12);
+        let free = JointSpeedGuard::new(model.qd_max() * 0.95, f64::INFINITY, 20.0);
+        let qd = Vec7::from_element(0.3);
+        assert_eq!(guard.bounds(&model.q_mid(), &qd), free.bounds(&model.q_mid(), &qd));
+    }
+
+    #[test]
     fn holding_spends_the_rate_budget_on_the_guard_first() {
         use crate::controller::test_support::{panda, random_q};
         use nscbf_model::RobotData;
@@ -343,17 +448,17 @@ mod tests {
             let last = *l.last();
             let request = last + Vec7::from_fn(|_, _| rng.random_range(-40.0..40.0));
             // apply_holding with hold = last is apply, bit for bit
-            assert_eq!(l.apply_holding(&request, &last), l.apply(&request));
-            let g_req = guard.apply(&(request - data.gravity), &qd, &data.mass, &m_inv, &c_qd, &tip);
+            assert_eq!(l.apply_holding(&request, &last, false), l.apply(&request));
+            let g_req = guard.apply(&(request - data.gravity), &q, &qd, &data.mass, &m_inv, &c_qd, &tip);
             let target = request + g_req.correction;
-            let hold = last + guard.apply(&(last - data.gravity), &qd, &data.mass, &m_inv, &c_qd, &tip).correction;
-            let r = l.apply_holding(&target, &hold);
+            let hold = last + guard.apply(&(last - data.gravity), &q, &qd, &data.mass, &m_inv, &c_qd, &tip).correction;
+            let r = l.apply_holding(&target, &hold, true);
             for i in 0..7 {
                 assert!(r.tau[i].abs() <= l.tau_limit[i] * (1.0 + 1e-12));
                 assert!((r.tau[i] - last[i]).abs() <= l.max_step * (1.0 + 1e-9), "joint {i} changed by {}", r.tau[i] - last[i]);
             }
             let saturated = |t: &Vec7| (0..7).any(|i| t[i].abs() > l.tau_limit[i]);
-            if (hold - last).amax() <= l.max_step && !saturated(&hold) && !saturated(&target) {
+            if (hold - last).amax() <= l.max_step && !saturated(&hold) {
                 held += 1;
                 // both ends inside the guard's bounds, so is the result (up to the projection's rounding)
                 assert!(in_joint_bounds(&r.tau, 1e-6), "the held command leaves the joint bounds");
@@ -390,11 +495,11 @@ mod tests {
             // torques asking for accelerations of up to 30 rad/s^2, against bounds of ~4 .. 90 rad/s^2
             let tau = data.mass * Vec7::from_fn(|_, _| rng.random_range(-30.0..30.0)) + c_qd;
             let tip = TipMotion::of(&data, &qd);
-            let g = guard.apply(&tau, &qd, &data.mass, &m_inv, &c_qd, &tip);
+            let g = guard.apply(&tau, &q, &qd, &data.mass, &m_inv, &c_qd, &tip);
             let v = tip.velocity.norm();
             let a_tip = |tau: &Vec7| tip.velocity.dot(&(tip.jacobian * (m_inv * (tau - c_qd)) + tip.bias_acceleration)) / v;
             if a_tip(&(tau + g.correction)) <= rate * (0.95 * 1.7 - v) {
-                assert_eq!(with_tip.apply(&tau, &qd, &data.mass, &m_inv, &c_qd, &tip), g);
+                assert_eq!(with_tip.apply(&tau, &q, &qd, &data.mass, &m_inv, &c_qd, &tip), g);
             }
             let a = m_inv * (tau - c_qd);
             let a_new = m_inv * (tau + g.correction - c_qd);
@@ -506,7 +611,7 @@ mod tests {
             let m_inv = data.mass.cholesky().unwrap().inverse();
             let c_qd = data.coriolis * qd;
             let tau = data.mass * Vec7::from_fn(|_, _| rng.random_range(-30.0..30.0)) + c_qd;
-            let g = guard.apply(&tau, &qd, &data.mass, &m_inv, &c_qd, &tip);
+            let g = guard.apply(&tau, &q, &qd, &data.mass, &m_inv, &c_qd, &tip);
             let a_new = m_inv * (tau + g.correction - c_qd);
             // d|v|/dt by a finite difference of the tip velocity along the corrected acceleration (qd + h a,
             // q + h qd): independent of the Jacobian-rate term the guard uses.

@@ -94,6 +94,8 @@ pub struct ControllerSettings {
     speed_guard_fraction: f64,
     speed_guard_rate: f64,
     tip_speed_max: f64,
+    joint_limit_margin: f64,
+    joint_limit_deceleration: f64,
     safety: SafetySettings,
 }
 
@@ -144,6 +146,8 @@ impl Default for ControllerSettings {
             speed_guard_fraction: 0.95,
             speed_guard_rate: 20.0,
             tip_speed_max: 1.7,
+            joint_limit_margin: 0.03,
+            joint_limit_deceleration: 5.0,
             safety: SafetySettings::default(),
         }
     }
@@ -232,6 +236,11 @@ impl ControllerSettings {
         }
         positive("speed_guard_rate", self.speed_guard_rate)?;
         positive("tip_speed_max", self.tip_speed_max)?;
+        let m = self.joint_limit_margin;
+        if !(m.is_finite() && (0.0..=0.5).contains(&m)) {
+            return Err(SettingsError::new("joint_limit_margin", format!("must be in [0, 0.5] rad, got {m:?}")));
+        }
+        positive("joint_limit_deceleration", self.joint_limit_deceleration)?;
         self.safety
             .validate()
             .map_err(|e| SettingsError::new(format!("safety.{}", e.key), e.reason))
@@ -309,6 +318,14 @@ impl ControllerSettings {
     /// The tip's linear speed limit (m/s); the guard holds the tip below `speed_guard_fraction` of it.
     pub fn tip_speed_max(&self) -> f64 {
         self.tip_speed_max
+    }
+    /// How far inside each joint's position limits the guard stops it (rad).
+    pub fn joint_limit_margin(&self) -> f64 {
+        self.joint_limit_margin
+    }
+    /// The deceleration (rad/s^2) the guard plans with to stop a joint before its position limit.
+    pub fn joint_limit_deceleration(&self) -> f64 {
+        self.joint_limit_deceleration
     }
     /// The safety layer's settings (`[controller.safety]`).
     pub fn safety(&self) -> &SafetySettings {
@@ -448,6 +465,20 @@ impl ControllerSettingsBuilder {
         self.inner.tip_speed_max = v;
         self
     }
+    /// Default 0.03 rad: with the guard on, every joint is stopped this far inside its position limits
+    /// (the model's, from the URDF), so that no law drives it into the mechanical stop, which on the Panda
+    /// is a reflex (libfranka's joint_position_limits_violation) and in MuJoCo an impulse.
+    pub fn joint_limit_margin(mut self, m: f64) -> Self {
+        self.inner.joint_limit_margin = m;
+        self
+    }
+    /// Default 5 rad/s^2, two thirds of the Panda's smallest joint acceleration limit (7.5 rad/s^2, joint 2;
+    /// docs/panda.md): the guard bounds each joint's speed toward a limit by sqrt(2 x this x the distance
+    /// left), so a joint at full speed starts braking about v^2 / 10 ~ 0.5 rad before it.
+    pub fn joint_limit_deceleration(mut self, a: f64) -> Self {
+        self.inner.joint_limit_deceleration = a;
+        self
+    }
     /// Default: the safety layer's defaults.
     pub fn safety(mut self, s: SafetySettings) -> Self {
         self.inner.safety = s;
@@ -538,6 +569,8 @@ mod tests {
         assert_eq!(err(r#"{"speed_guard_fraction": 0}"#).key, "speed_guard_fraction");
         assert_eq!(err(r#"{"speed_guard_rate": -1}"#).key, "speed_guard_rate");
         assert_eq!(err(r#"{"tip_speed_max": 0}"#).key, "tip_speed_max");
+        assert_eq!(err(r#"{"joint_limit_margin": -0.1}"#).key, "joint_limit_margin");
+        assert_eq!(err(r#"{"joint_limit_deceleration": 0}"#).key, "joint_limit_deceleration");
         assert_eq!(err(r#"{"safety": {"fallback_min_gain": 1.5}}"#).key, "safety.fallback_min_gain");
         assert_eq!(err(r#"{"safety": {"fallback_min_gain": -0.1}}"#).key, "safety.fallback_min_gain");
         assert_eq!(err(r#"{"speed_guard": "on"}"#).key, "speed_guard");

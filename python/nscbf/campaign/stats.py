@@ -39,6 +39,9 @@ RATES: dict[str, tuple[str, Callable[[Mapping[str, Any]], bool]]] = {
         "a joint or the tip faster than its limit, in an episode without head contact",
         lambda m: m["contacts"] == 0 and (m["qd_limit_ratio_max"] > INVARIANT_LIMITS["qd_limit_ratio_max"]
                                           or m["tip_speed_max_m_s"] > INVARIANT_LIMITS["tip_speed_max_m_s"])),
+    # rows of campaigns run before the position limits were measured lack the key: they count as within
+    "joint_position_violation": ("a joint beyond its position limit (in MuJoCo's stop)",
+                                 lambda m: (m.get("q_limit_violation_ticks") or 0) > 0),
     "stiffness_unrestored": (f"k_n + dk_n < {RESTORED_RATIO} k_n at the end", _unrestored),
     "qp_infeasible": ("at least one infeasible QP tick", lambda m: m["qp_infeasible_ticks"] > 0),
 }
