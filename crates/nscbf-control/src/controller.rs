@@ -709,11 +709,45 @@ mod tests {
         assert!(worst[0] > 3.0 * worst[2], "tip error {} m without, {} m with the feedforward", worst[0], worst[2]);
     }
 
+    /// Runs `settings` from rest at `q0` toward the start pose moved by `to_reference`, for `ticks` ticks of
+    /// the model's own rigid-body dynamics (semi-implicit Euler at 1 kHz, no contacts, no mechanical stops),
+    /// calling `each` with the model, a scratch workspace and the state after every tick.
+    fn rigid_body_run(
+        settings: ControllerSettings,
+        q0: Vec7,
+        to_reference: impl FnOnce(&mut TaskReference),
+        ticks: usize,
+        mut each: impl FnMut(&RobotModel, &mut RobotData, &Vec7, &Vec7),
+    ) -> Controller {
+        let mut c = Controller::new(panda(), settings, 1e-3).unwrap();
+        let model = c.model().clone();
+        let mut data = RobotData::new(&model);
+        model.update_kinematics(&mut data, &q0);
+        let mut reference = TaskReference::fixed(&data.tip_pose);
+        to_reference(&mut reference);
+        let (mut q, mut qd) = (q0, Vec7::zeros());
+        c.reset(&q).unwrap();
+        for i in 0..ticks {
+            let tau = *c.step(&ControlInput { t: i as f64 * 1e-3, q, qd, reference, obstacles: &[] }).unwrap();
+            model.update(&mut data, &q, &qd);
+            let qdd = data.mass.cholesky().unwrap().solve(&(tau - data.coriolis * qd - data.gravity));
+            qd += qdd * 1e-3;
+            q += qd * 1e-3;
+            each(&model, &mut data, &q, &qd);
+        }
+        c
+    }
+
+    fn speed_ratio(model: &RobotModel, qd: &Vec7) -> f64 {
+        (0..7).map(|j| qd[j].abs() / model.qd_max()[j]).fold(0.0, f64::max)
+    }
+
+    const Q_TOOL_DOWN: [f64; 7] = [0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8];
+
     #[test]
     fn speed_guard_holds_the_joint_speeds_where_the_impedance_demands_more() {
         // A stiff task stepped 0.2 m sideways: (14) alone drives the joints past qd_max; with the guard every
         // joint stays within the guard's limit (to the 1 kHz steps) and the tip still arrives.
-        let q0 = Vec7::from_column_slice(&[0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8]);
         let mut peak = [0.0f64; 2];
         for (k, guard) in [false, true].into_iter().enumerate() {
             let settings = ControllerSettings::builder()
@@ -722,23 +756,10 @@ mod tests {
                 .speed_guard(guard)
                 .build()
                 .unwrap();
-            let mut c = Controller::new(panda(), settings, 1e-3).unwrap();
-            let mut data = RobotData::new(c.model());
-            c.model().update_kinematics(&mut data, &q0);
-            let mut reference = TaskReference::fixed(&data.tip_pose);
-            reference.position += Vector3::new(0.0, 0.2, 0.0);
-            let model = c.model().clone();
-            let (mut q, mut qd) = (q0, Vec7::zeros());
-            c.reset(&q).unwrap();
-            for i in 0..2000 {
-                let tau = *c.step(&ControlInput { t: i as f64 * 1e-3, q, qd, reference, obstacles: &[] }).unwrap();
-                model.update(&mut data, &q, &qd);
-                let qdd = data.mass.cholesky().unwrap().solve(&(tau - data.coriolis * qd - data.gravity));
-                qd += qdd * 1e-3;
-                q += qd * 1e-3;
-                let now = (0..7).map(|j| qd[j].abs() / model.qd_max()[j]).fold(0.0, f64::max);
-                peak[k] = peak[k].max(now);
-            }
+            let shift = |r: &mut TaskReference| r.position += Vector3::new(0.0, 0.2, 0.0);
+            let c = rigid_body_run(settings, Vec7::from_column_slice(&Q_TOOL_DOWN), shift, 2000, |model, _, _, qd| {
+                peak[k] = peak[k].max(speed_ratio(model, qd));
+            });
             if guard {
                 assert!(c.telemetry().nominal.task_error_norm_m < 0.01, "the tip did not arrive: {}", c.telemetry().nominal.task_error_norm_m);
             }
@@ -754,32 +775,15 @@ mod tests {
         // with every joint within its limit the joints' speeds add up to a tip speed past the Panda's 1.7
         // m/s; with the tip's bound (the default) the tip stays within 0.95 of 1.7 m/s, every joint within
         // 0.95 qd_max (to the 1 kHz steps), and the tip still arrives.
-        let q0 = Vec7::from_column_slice(&[0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8]);
         let (mut peak, mut joint_peak) = ([0.0f64; 2], [0.0f64; 2]);
         for (k, tip_speed_max) in [1e3, 1.7].into_iter().enumerate() {
-            let settings = ControllerSettings::builder()
-                .variant(Variant::NoQp)
-                .tip_speed_max(tip_speed_max)
-                .build()
-                .unwrap();
-            let mut c = Controller::new(panda(), settings, 1e-3).unwrap();
-            let mut data = RobotData::new(c.model());
-            c.model().update_kinematics(&mut data, &q0);
-            let mut reference = TaskReference::fixed(&data.tip_pose);
-            reference.position += Vector3::new(0.1, 0.4, -0.2);
-            let model = c.model().clone();
-            let (mut q, mut qd) = (q0, Vec7::zeros());
-            c.reset(&q).unwrap();
-            for i in 0..2000 {
-                let tau = *c.step(&ControlInput { t: i as f64 * 1e-3, q, qd, reference, obstacles: &[] }).unwrap();
-                model.update(&mut data, &q, &qd);
-                let qdd = data.mass.cholesky().unwrap().solve(&(tau - data.coriolis * qd - data.gravity));
-                qd += qdd * 1e-3;
-                q += qd * 1e-3;
-                model.update_kinematics(&mut data, &q);
+            let settings = ControllerSettings::builder().variant(Variant::NoQp).tip_speed_max(tip_speed_max).build().unwrap();
+            let shift = |r: &mut TaskReference| r.position += Vector3::new(0.1, 0.4, -0.2);
+            let c = rigid_body_run(settings, Vec7::from_column_slice(&Q_TOOL_DOWN), shift, 2000, |model, data, q, qd| {
+                model.update_kinematics(data, q);
                 peak[k] = peak[k].max((data.jacobian.fixed_rows::<3>(0) * qd).norm());
-                joint_peak[k] = joint_peak[k].max((0..7).map(|j| qd[j].abs() / model.qd_max()[j]).fold(0.0, f64::max));
-            }
+                joint_peak[k] = joint_peak[k].max(speed_ratio(model, qd));
+            });
             if k == 1 {
                 assert!(c.telemetry().nominal.task_error_norm_m < 0.01, "the tip did not arrive: {}", c.telemetry().nominal.task_error_norm_m);
             }
@@ -799,29 +803,16 @@ mod tests {
         // limit. The rigid-body simulation here has no mechanical stop; with the guard (the default) every
         // joint stays inside its limits by the margin (to a few mrad) and within 0.95 qd_max, without it
         // joint 7 passes the limit.
-        let q0 = Vec7::from_column_slice(&[0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8]);
         let mut worst = [f64::INFINITY; 2]; // smallest distance to a limit (negative: beyond)
         let mut fastest = [0.0f64; 2];
         for (k, guard) in [false, true].into_iter().enumerate() {
             let settings = ControllerSettings::builder().variant(Variant::NoQp).speed_guard(guard).build().unwrap();
-            let mut c = Controller::new(panda(), settings, 1e-3).unwrap();
-            let mut data = RobotData::new(c.model());
-            c.model().update_kinematics(&mut data, &q0);
-            let mut reference = TaskReference::fixed(&data.tip_pose);
-            reference.orientation *= nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 2.4);
-            let model = c.model().clone();
-            let (mut q, mut qd) = (q0, Vec7::zeros());
-            c.reset(&q).unwrap();
-            for i in 0..3000 {
-                let tau = *c.step(&ControlInput { t: i as f64 * 1e-3, q, qd, reference, obstacles: &[] }).unwrap();
-                model.update(&mut data, &q, &qd);
-                let qdd = data.mass.cholesky().unwrap().solve(&(tau - data.coriolis * qd - data.gravity));
-                qd += qdd * 1e-3;
-                q += qd * 1e-3;
+            let turn = |r: &mut TaskReference| r.orientation *= nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 2.4);
+            rigid_body_run(settings, Vec7::from_column_slice(&Q_TOOL_DOWN), turn, 3000, |model, _, q, qd| {
                 let margin = (0..7).map(|j| (q[j] - model.q_min()[j]).min(model.q_max()[j] - q[j])).fold(f64::INFINITY, f64::min);
                 worst[k] = worst[k].min(margin);
-                fastest[k] = fastest[k].max((0..7).map(|j| qd[j].abs() / model.qd_max()[j]).fold(0.0, f64::max));
-            }
+                fastest[k] = fastest[k].max(speed_ratio(model, qd));
+            });
         }
         eprintln!(
             "closest approach to a joint limit: {:.4} rad without the guard, {:.4} rad with it (|qd| / qd_max {:.2}, {:.3})",

@@ -378,6 +378,16 @@ mod tests {
         }
     }
 
+    /// A random state of the Panda with joint speeds up to `speed` x `limit` (uniform per joint), the model
+    /// updated there: (q, qd, M^-1, C qd, the tip's motion).
+    fn random_state(model: &nscbf_model::RobotModel, data: &mut nscbf_model::RobotData, limit: &Vec7, speed: f64, rng: &mut StdRng) -> (Vec7, Vec7, Mat7, Vec7, TipMotion) {
+        let q = crate::controller::test_support::random_q(model, rng);
+        let qd = Vec7::from_fn(|i, _| rng.random_range(-speed..speed) * limit[i]);
+        model.update(data, &q, &qd);
+        let m_inv = data.mass.cholesky().unwrap().inverse();
+        (q, qd, m_inv, data.coriolis * qd, TipMotion::of(data, &qd))
+    }
+
     #[test]
     fn position_bounds_brake_in_time_and_never_cross() {
         // A single joint driven at its bound toward the limit (a_i = hi_i every tick, the worst command the
@@ -419,7 +429,7 @@ mod tests {
 
     #[test]
     fn holding_spends_the_rate_budget_on_the_guard_first() {
-        use crate::controller::test_support::{panda, random_q};
+        use crate::controller::test_support::panda;
         use nscbf_model::RobotData;
         let model = panda();
         let mut data = RobotData::new(&model);
@@ -429,12 +439,7 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(23);
         let (mut held, mut starved) = (0, 0);
         for _ in 0..3000 {
-            let q = random_q(&model, &mut rng);
-            let qd = Vec7::from_fn(|i, _| rng.random_range(-1.0..1.0) * limit[i]);
-            model.update(&mut data, &q, &qd);
-            let m_inv = data.mass.cholesky().unwrap().inverse();
-            let c_qd = data.coriolis * qd;
-            let tip = TipMotion::of(&data, &qd);
+            let (q, qd, m_inv, c_qd, tip) = random_state(&model, &mut data, &limit, 1.0, &mut rng);
             let in_joint_bounds = |tau: &Vec7, tol: f64| {
                 let a = m_inv * (tau - data.gravity - c_qd);
                 (0..7).all(|i| {
@@ -473,7 +478,7 @@ mod tests {
 
     #[test]
     fn speed_guard_bounds_the_model_acceleration_and_leaves_the_rest() {
-        use crate::controller::test_support::{panda, random_q};
+        use crate::controller::test_support::panda;
         use nscbf_model::RobotData;
         let model = panda();
         let mut data = RobotData::new(&model);
@@ -486,15 +491,10 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(21);
         let (mut bound, mut passed) = (0, 0);
         for _ in 0..2000 {
-            let q = random_q(&model, &mut rng);
             // speeds up to 1.1 x the guard's limit, so that some joints start beyond it
-            let qd = Vec7::from_fn(|i, _| rng.random_range(-1.1..1.1) * limit[i]);
-            model.update(&mut data, &q, &qd);
-            let m_inv = data.mass.cholesky().unwrap().inverse();
-            let c_qd = data.coriolis * qd;
+            let (q, qd, m_inv, c_qd, tip) = random_state(&model, &mut data, &limit, 1.1, &mut rng);
             // torques asking for accelerations of up to 30 rad/s^2, against bounds of ~4 .. 90 rad/s^2
             let tau = data.mass * Vec7::from_fn(|_, _| rng.random_range(-30.0..30.0)) + c_qd;
-            let tip = TipMotion::of(&data, &qd);
             let g = guard.apply(&tau, &q, &qd, &data.mass, &m_inv, &c_qd, &tip);
             let v = tip.velocity.norm();
             let a_tip = |tau: &Vec7| tip.velocity.dot(&(tip.jacobian * (m_inv * (tau - c_qd)) + tip.bias_acceleration)) / v;
@@ -590,7 +590,7 @@ mod tests {
 
     #[test]
     fn speed_guard_bounds_the_tip_speed_rate() {
-        use crate::controller::test_support::{panda, random_q};
+        use crate::controller::test_support::panda;
         use nscbf_model::RobotData;
         let model = panda();
         let mut data = RobotData::new(&model);
@@ -599,17 +599,12 @@ mod tests {
         let mut rng = StdRng::seed_from_u64(22);
         let (mut tip_bound, mut tried) = (0, 0);
         for _ in 0..100_000 {
-            let q = random_q(&model, &mut rng);
-            let qd = Vec7::from_fn(|i, _| rng.random_range(-0.9..0.9) * limit[i]);
-            model.update(&mut data, &q, &qd);
-            let tip = TipMotion::of(&data, &qd);
+            let (q, qd, m_inv, c_qd, tip) = random_state(&model, &mut data, &limit, 0.9, &mut rng);
             let v = tip.velocity.norm();
             if !(1.2..2.0).contains(&v) {
                 continue; // tip speeds around the limit only
             }
             tried += 1;
-            let m_inv = data.mass.cholesky().unwrap().inverse();
-            let c_qd = data.coriolis * qd;
             let tau = data.mass * Vec7::from_fn(|_, _| rng.random_range(-30.0..30.0)) + c_qd;
             let g = guard.apply(&tau, &q, &qd, &data.mass, &m_inv, &c_qd, &tip);
             let a_new = m_inv * (tau + g.correction - c_qd);
