@@ -198,20 +198,26 @@ def test_speed_guard_holds_the_tip_speed_toward_a_far_reference(tmp_path: Path) 
         assert m["task_error_final_m"] < 0.005
 
 
-def test_speed_guard_keeps_the_joints_off_their_mechanical_stops(tmp_path: Path) -> None:
-    """The hand turned 2.4 rad about its axis: joint 7 (at 0.8 rad, limit 2.8973) would have to pass its
-    limit. In MuJoCo (its true joint positions, whose limits are the plant's stops) the unguarded command
-    drives joint 7 into the stop, which `nscbf run` warns about; with the guard (the default) every joint
-    stays the margin (0.03 rad) inside its limits, within 0.95 qd_max."""
-    from nscbf.cli import episode_warnings
-
+def hand_turn_scenario(tmp_path: Path, at: float = 0.5) -> Path:
+    """The hand turned 2.4 rad about its axis by t = `at` s: joint 7 (at 0.8 rad, limit 2.8973) would have
+    to pass its limit."""
     q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
     probe = scn.load(scenario_file(tmp_path, q0=q0, duration=0.1, task=""))
     pose0 = np.asarray(scn.load_model(probe).pose(q0))
     r = pose0[:3, :3] @ np.array([[np.cos(2.4), -np.sin(2.4), 0], [np.sin(2.4), np.cos(2.4), 0], [0, 0, 1]])
     rpy = [float(np.arctan2(r[2, 1], r[2, 2])), float(-np.arcsin(r[2, 0])), float(np.arctan2(r[1, 0], r[0, 0]))]
-    path = scenario_file(tmp_path, q0=q0, duration=3.0, name="turn",
-                         task=f"{{ t = 0.5, position = {pose0[:3, 3].tolist()}, rpy = {rpy} }}")
+    return scenario_file(tmp_path, q0=q0, duration=at + 2.5, name="turn",
+                         task=f"{{ t = {at}, position = {pose0[:3, 3].tolist()}, rpy = {rpy} }}")
+
+
+def test_speed_guard_keeps_the_joints_off_their_mechanical_stops(tmp_path: Path) -> None:
+    """The hand turned 2.4 rad about its axis (hand_turn_scenario). In MuJoCo (its true joint positions,
+    whose limits are the plant's stops) the unguarded command drives joint 7 into the stop, which `nscbf
+    run` warns about; with the guard (the default) every joint stays the margin (0.03 rad) inside its
+    limits, within 0.95 qd_max."""
+    from nscbf.cli import episode_warnings
+
+    path = hand_turn_scenario(tmp_path)
     sc = scn.load(path)
     off = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), speed_guard=False))
     unguarded = runner.run_variants(off, ["no_qp"], None, progress=False, record=False)[0].metrics
@@ -223,6 +229,29 @@ def test_speed_guard_keeps_the_joints_off_their_mechanical_stops(tmp_path: Path)
     assert guarded["q_limit_violation_ticks"] == 0 and guarded["q_limit_margin_min_rad"] >= 0.03 - 0.005
     assert not any("beyond its position limit" in w for w in episode_warnings(guarded))
     assert guarded["qd_limit_ratio_max"] <= 0.95 * 1.01 and guarded["contacts"] == 0
+
+
+@pytest.mark.parametrize("reflex", ["log", "stop"])
+def test_position_reflex_is_logged_and_can_stop(tmp_path: Path, reflex: str) -> None:
+    """The unguarded hand turn, slow enough (over 3 s) that no joint exceeds its speed limit, with `[plant]
+    reflex`: the plant logs joint 7 entering its stop on /log (read back from the recording), and "stop"
+    ends the episode there with the reflex's error."""
+    from nscbf.recording import read_recording
+
+    sc = scn.load(hand_turn_scenario(tmp_path, at=3.0))
+    sc = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), speed_guard=False),
+                             plant=dataclasses.replace(sc.plant, reflex=reflex))
+    res = runner.run_episode(sc, "no_qp", tmp_path / "out", progress=False)
+    rec = read_recording(next((tmp_path / "out").glob("*.mcap")))
+    entries = [e for e in rec.log if "joint position limit: panda_joint7" in e.message]
+    assert entries and "mechanical stop" in entries[0].message
+    if reflex == "stop":
+        assert res.error is not None and "joint position limit: panda_joint7" in res.error
+        assert 'plant.reflex = "stop"' in res.error
+        assert res.metrics["q_limit_violation_ticks"] == 1  # it ended at the first tick beyond the limit
+    else:
+        assert res.error is None and res.metrics["q_limit_violation_ticks"] > 1
+        assert res.metrics["qd_limit_violation_ticks"] == 0  # the position reflex, not the speed one
 
 
 def test_join_boxes_tank_stays_above_delta(join_boxes) -> None:

@@ -249,6 +249,8 @@ class EpisodeStepper:
         dof_adr: Sequence[int],
         ctrl_max: Sequence[float],
         qd_max: Sequence[float],
+        q_min: Sequence[float],
+        q_max: Sequence[float],
         joint_names: Sequence[str],
         stop_on_reflex: bool,
         tip_body: int,

@@ -345,6 +345,7 @@ class Plant:
         arrays (keyword arguments of nscbf.EpisodeStepper)."""
         return {"qpos_adr": self.qpos_adr.tolist(), "dof_adr": self.dof_adr.tolist(),
                 "ctrl_max": self.ctrl_max.tolist(), "joint_names": list(self.joint_names),
+                "q_min": self.q_min.tolist(), "q_max": self.q_max.tolist(),
                 "tip_body": int(self.tip_body), "part_mocaps": self.part_mocaps.tolist(),
                 "ref_mocap": int(self.ref_mocap), "truth": self.ground_truth}
 

@@ -115,9 +115,9 @@ class SensorSpec:
 @dataclass(frozen=True)
 class PlantMismatch:
     """How the simulated robot differs from the controller's nominal model (the plant only), and what it
-    does when a joint exceeds its speed limit (`reflex`: "log" counts and logs it on /log and goes on, so
-    that the metrics cover the whole episode; "stop" ends the episode with an error, as libfranka's reflex
-    stops the robot)."""
+    does when a joint exceeds its speed limit or passes its position limit, into MuJoCo's stop (`reflex`:
+    "log" counts and logs it on /log and goes on, so that the metrics cover the whole episode; "stop" ends
+    the episode with an error, as libfranka's reflex stops the robot)."""
 
     payload_mass_kg: float = 0.0
     payload_com: tuple[float, float, float] = (0.0, 0.0, 0.0)  # in the flange frame panda_link8 (m)
@@ -127,7 +127,7 @@ class PlantMismatch:
     reflex: str = "log"  # one of REFLEXES
 
 
-#: `[plant] reflex`: what the plant does when a joint exceeds its speed limit (the Panda's reflex).
+#: `[plant] reflex`: what the plant does when a joint exceeds its speed or position limit (the Panda's reflex).
 REFLEXES = ("log", "stop")
 
 

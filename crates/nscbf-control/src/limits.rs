@@ -154,9 +154,13 @@ pub struct JointSpeedGuard {
 /// the bound brakes at exactly `deceleration`).
 #[derive(Debug, Clone, Copy)]
 pub struct PositionLimits {
+    /// Lower position limits (rad).
     pub q_min: Vec7,
+    /// Upper position limits (rad).
     pub q_max: Vec7,
+    /// How far inside the limits a joint is stopped (rad).
     pub margin: f64,
+    /// The braking deceleration planned with (rad/s^2).
     pub deceleration: f64,
 }
 
@@ -181,8 +185,11 @@ pub struct Guarded {
 /// v = J_v qd and Jdot_v qd.
 #[derive(Debug, Clone, Copy)]
 pub struct TipMotion {
+    /// J_v, the tip Jacobian's translational rows.
     pub jacobian: Mat3x7,
+    /// v = J_v qd (m/s).
     pub velocity: Vector3<f64>,
+    /// Jdot_v qd, the tip's linear acceleration at qdd = 0 (m/s^2).
     pub bias_acceleration: Vector3<f64>,
 }
 

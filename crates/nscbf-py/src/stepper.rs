@@ -230,7 +230,7 @@ impl PyEpisodeStepper {
 impl PyEpisodeStepper {
     #[new]
     #[allow(clippy::too_many_arguments)]
-    #[pyo3(signature = (controller, recorder, data, *, ticks, dt, qpos_adr, dof_adr, ctrl_max, qd_max, joint_names,
+    #[pyo3(signature = (controller, recorder, data, *, ticks, dt, qpos_adr, dof_adr, ctrl_max, qd_max, q_min, q_max, joint_names,
                         stop_on_reflex, tip_body, part_mocaps, ref_mocap, part_names, visual_every, truth,
                         safety_distance, a_br))]
     fn new(
@@ -244,6 +244,8 @@ impl PyEpisodeStepper {
         dof_adr: Vec<usize>,
         ctrl_max: Vec<f64>,
         qd_max: Vec<f64>,
+        q_min: Vec<f64>,
+        q_max: Vec<f64>,
         joint_names: Vec<String>,
         stop_on_reflex: bool,
         tip_body: usize,
@@ -277,6 +279,8 @@ impl PyEpisodeStepper {
             dof_adr: usize7(dof_adr, "dof_adr")?,
             ctrl_max: f64x7(ctrl_max, "ctrl_max")?,
             qd_max: f64x7(qd_max, "qd_max")?,
+            q_min: f64x7(q_min, "q_min")?,
+            q_max: f64x7(q_max, "q_max")?,
             joint_names,
             stop_on_reflex,
             tip_body,

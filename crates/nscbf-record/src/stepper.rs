@@ -29,9 +29,13 @@ pub struct StepperLayout {
     pub ctrl_max: [f64; 7],
     /// The Panda's joint speed limits (rad/s), for the reflex on the true speeds.
     pub qd_max: [f64; 7],
+    /// The joints' lower position limits (rad, MuJoCo's ranges), for the reflex on the true positions.
+    pub q_min: [f64; 7],
+    /// The joints' upper position limits (rad).
+    pub q_max: [f64; 7],
     /// Joint names, for the reflex's message.
     pub joint_names: Vec<String>,
-    /// End the episode when a true joint speed exceeds its limit (plant.reflex = "stop").
+    /// End the episode when a true joint speed or position exceeds its limit (plant.reflex = "stop").
     pub stop_on_reflex: bool,
     /// Body index of the tip frame (its xpos, xquat are the true tip pose).
     pub tip_body: usize,
@@ -201,13 +205,14 @@ impl EpisodeSeries {
     }
 }
 
-/// The transitions the episode logs on /log (QP active, infeasible, tank blocked, speed limit).
+/// The transitions the episode logs on /log (QP active, infeasible, tank blocked, speed and position limit).
 #[derive(Debug, Clone, Copy, Default)]
 struct Flags {
     active: bool,
     infeasible: bool,
     tank_blocked: bool,
     over_speed: bool,
+    beyond_position: bool,
 }
 
 /// One episode's per-tick work (see the module documentation).
@@ -381,7 +386,8 @@ impl EpisodeStepper {
             self.log_events(rec, t, controller)?;
         }
 
-        // the Panda's reflex, on the true joint speeds (the first joint with the largest ratio is named)
+        // the Panda's reflexes, on the true joint speeds and positions (the first joint with the largest
+        // ratio, or the furthest beyond its limit, is named); each logged where it starts
         let lay = &self.layout;
         let (mut worst, mut ratio) = (0, f64::NEG_INFINITY);
         for (j, v) in qd_true.iter().enumerate() {
@@ -391,18 +397,38 @@ impl EpisodeStepper {
             }
         }
         let over = ratio > 1.0;
-        let starts = over && !self.flags.over_speed;
+        let speed_starts = over && !self.flags.over_speed;
         self.flags.over_speed = over;
-        if starts {
-            let msg = format!(
+        let (mut deepest, mut depth) = (0, 0.0);
+        for (j, x) in q_true.iter().enumerate() {
+            let d = (lay.q_min[j] - x).max(x - lay.q_max[j]);
+            if d > depth {
+                (deepest, depth) = (j, d);
+            }
+        }
+        let beyond = depth > 0.0;
+        let position_starts = beyond && !self.flags.beyond_position;
+        self.flags.beyond_position = beyond;
+        let mut reflexes = [None, None];
+        if speed_starts {
+            reflexes[0] = Some(format!(
                 "joint speed limit: {} at {:.3} rad/s exceeds {:.3} rad/s (the Panda's reflex would stop the robot)",
                 lay.joint_names[worst],
                 qd_true[worst].abs(),
                 lay.qd_max[worst]
-            );
+            ));
+        }
+        if position_starts {
+            reflexes[1] = Some(format!(
+                "joint position limit: {} at {:.4} rad is {:.4} rad beyond [{:.4}, {:.4}] (in the mechanical stop; the \
+                 Panda's reflex would stop the robot)",
+                lay.joint_names[deepest], q_true[deepest], depth, lay.q_min[deepest], lay.q_max[deepest]
+            ));
+        }
+        for msg in reflexes.iter().flatten() {
             let level = if lay.stop_on_reflex { LogLevel::Error } else { LogLevel::Warning };
-            if let Some(rec) = recorder {
-                rec.recorder().log(t, level, LOG_NAME, &msg)?;
+            if let Some(rec) = recorder.as_deref_mut() {
+                rec.recorder().log(t, level, LOG_NAME, msg)?;
             }
             if lay.stop_on_reflex {
                 return Ok(TickOutcome::ReflexStop(format!(
