@@ -50,14 +50,21 @@ struct Loop {
 impl Loop {
     /// Runs `ticks` closed-loop ticks; returns (heap allocations during them, Clarabel solves).
     fn run(&mut self, ticks: usize) -> (usize, usize) {
+        let (allocations, solved, _) = self.run_counting_guard(ticks);
+        (allocations, solved)
+    }
+
+    /// `run`, also counting the ticks where the speed guard bound something.
+    fn run_counting_guard(&mut self, ticks: usize) -> (usize, usize, usize) {
         let dt = 1e-3;
-        let mut solved = 0;
+        let (mut solved, mut guarded) = (0, 0);
         let before = ALLOCATIONS.load(Ordering::Relaxed);
         for k in 0..ticks {
             let input =
                 ControlInput { t: k as f64 * dt, q: self.q, qd: self.qd, reference: self.reference, obstacles: &self.head };
             let tau = *self.controller.step(&input).expect("finite tick");
             solved += self.controller.telemetry().safety.solves as usize;
+            guarded += usize::from(self.controller.telemetry().nominal.speed_guarded > 0);
             // Semi-implicit Euler on the model's own dynamics: M qdd = tau - C qd - G.
             self.model.update(&mut self.data, &self.q, &self.qd);
             let rhs = tau - self.data.coriolis * self.qd - self.data.gravity;
@@ -65,7 +72,7 @@ impl Loop {
             self.qd += qdd * dt;
             self.q += self.qd * dt;
         }
-        (ALLOCATIONS.load(Ordering::Relaxed) - before, solved)
+        (ALLOCATIONS.load(Ordering::Relaxed) - before, solved, guarded)
     }
 }
 
@@ -122,6 +129,22 @@ fn step_allocates_nothing_of_its_own() {
     let (allocations, solved) = lp.run(1000);
     assert_eq!(solved, 0);
     assert_eq!(allocations, 0, "{allocations} heap allocations in 1000 ticks without a solve");
+
+    // A reference 0.46 m away (the head still far, though the fast arm makes its rows demand now and then):
+    // the speed guard's joint, tip and position bounds bind (the tip's projection walks its breakpoints),
+    // and nothing is allocated beyond Clarabel's own per solve.
+    let mut far = TaskReference::fixed(&lp.data.tip_pose);
+    lp.controller = Controller::new(lp.model.clone(), ControllerSettings::default(), 1e-3).expect("valid controller");
+    (lp.q, lp.qd) = (q, Vec7::zeros());
+    lp.model.update_kinematics(&mut lp.data, &q);
+    far.position = lp.data.tip_pose.translation.vector + Vector3::new(0.1, 0.4, -0.2);
+    lp.reference = far;
+    lp.controller.reset(&q).expect("reset at a regular configuration");
+    lp.run(50);
+    let (allocations, solved, guarded) = lp.run_counting_guard(1000);
+    assert!(guarded > 100, "the guard must bind in the measured ticks (on {guarded} of 1000)");
+    assert_eq!(allocations, solved * per_solve, "{allocations} allocations in 1000 ticks with the guard binding, {solved} solves");
+    lp.reference = reference;
 
     // The same with the optional Coriolis decoupling (its finite difference of J reuses a workspace).
     let settings = ControllerSettings::builder().coriolis_decoupling(true).build().expect("valid settings");
