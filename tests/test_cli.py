@@ -224,13 +224,17 @@ def test_episode_warnings_name_what_went_wrong() -> None:
     from nscbf.cli import episode_warnings
     m = {"duration_s": 6.0, "steps": 6000, "qd_limit_violation_ticks": 3, "qd_limit_ratio_max": 1.2,
          "speed_reflex_events": 1, "speed_guard_ticks": 40, "stiffness_restored_t": None, "k_n_final_ratio": 0.5, "fallback_ticks": 250,
-         "main_task_flag": "fallback", "main_task_deviation_m": 0.012, "main_task_deviation_t": 2.5, "contacts": 0}
+         "main_task_flag": "fallback", "main_task_deviation_m": 0.012, "main_task_deviation_t": 2.5, "contacts": 0,
+         "tip_angular_speed_violation_ticks": 7, "tip_angular_speed_max_rad_s": 2.9,
+         "q_limit_violation_ticks": 12, "q_limit_margin_min_rad": -0.0123, "q_limit_margin_min_t": 1.25}
     w = "\n".join(episode_warnings(m))
     assert "3 ticks (up to 1.20 x qd_max; 1 reflex events)" in w
     assert "not restored by the end (k at 50 % of nominal)" in w
     assert "speed guard held a joint or the tip on 40 ticks (0.040 s)" in w
     assert "fallback acted for 0.250 s (250 ticks)" in w
     assert "12.0 mm from no_qp at t = 2.500 s (cause: fallback)" in w
+    assert "tip turning faster than 2.5 rad/s on 7 ticks (up to 2.90 rad/s)" in w
+    assert "beyond its position limit (in the mechanical stop) on 12 ticks (by up to 0.0123 rad at t = 1.250 s" in w
     assert episode_warnings({"duration_s": 1.0, "steps": 1000, "stiffness_restored_t": 0.0}) == []
 
 

@@ -126,6 +126,19 @@ def test_speed_violations_are_counted_as_reflex_events() -> None:
     assert m["qd_limit_ratio_max"] == pytest.approx(3.0 / 2.175)
 
 
+def test_tip_angular_speed_from_the_tip_orientations() -> None:
+    """The tip turns about z at 1 rad/s until t = 0.5 s, then at 3 rad/s (above the Panda's 2.5 rad/s): the
+    maximum is 3 rad/s and the 499 steps after t = 0.5 s count as violations, from the quaternions alone."""
+    s = series()
+    t = s["t"]
+    yaw = np.where(t < 0.5, t, 0.5 + 3.0 * (t - 0.5))
+    s["tip_quat"] = np.array([quat_from_rpy([0.0, 0.0, float(y)]) for y in yaw])
+    m = compute_metrics(s, a_br=1.0, safety_distance=np.array([0.3, 0.3]), q_mid=np.zeros(7), dt=DT,
+                        tank_delta=0.01, qd_max=np.full(7, 2.0))
+    assert m["tip_angular_speed_max_rad_s"] == pytest.approx(3.0, rel=1e-6)
+    assert m["tip_angular_speed_violation_ticks"] == int(np.count_nonzero(np.diff(yaw) / DT > 2.5)) == 499
+
+
 def test_joint_position_limit_margin_and_violations() -> None:
     """q of series(): joint j at linspace(0, 1, 7)[j] (1 - t), so joint 6 falls from 1.0 to ~0.001. With
     q_max = 0.9 on joint 6 it starts 0.1 rad beyond (ticks with t < 0.1 beyond it); with q_min = 0.2 on it,

@@ -60,8 +60,9 @@ BASELINE_TOLERANCES: dict[str, tuple[float, float]] = {
     "tip_speed_max_m_s": (0.01, 0.05),
 }
 
-#: Upper limits every episode must respect: |qd_i| <= qd_max,i, and the Panda's 1.7 m/s Cartesian limit.
-INVARIANT_LIMITS: dict[str, float] = {"qd_limit_ratio_max": 1.0, "tip_speed_max_m_s": 1.7}
+#: Upper limits every episode must respect: |qd_i| <= qd_max,i, and the Panda's Cartesian limits (1.7 m/s,
+#: 2.5 rad/s).
+INVARIANT_LIMITS: dict[str, float] = {"qd_limit_ratio_max": 1.0, "tip_speed_max_m_s": 1.7, "tip_angular_speed_max_rad_s": 2.5}
 #: Lower limits every episode must respect: no joint beyond its position limit (in MuJoCo, in the stop).
 INVARIANT_FLOORS: dict[str, float] = {"q_limit_margin_min_rad": 0.0}
 

@@ -176,6 +176,9 @@ def episode_warnings(m: dict[str, Any]) -> list[str]:
         out.append(f"the speed guard held a joint or the tip on {m['speed_guard_ticks']} ticks ({m['speed_guard_ticks'] * dt:.3f} s): "
                    "the laws asked for more speed than the guard's limits (or a joint neared its position limit), "
                    "and the task lagged instead")
+    if m.get("tip_angular_speed_violation_ticks"):
+        out.append(f"tip turning faster than 2.5 rad/s on {m['tip_angular_speed_violation_ticks']} ticks "
+                   f"(up to {m['tip_angular_speed_max_rad_s']:.2f} rad/s)")
     if m.get("q_limit_violation_ticks"):
         out.append(f"a joint beyond its position limit (in the mechanical stop) on {m['q_limit_violation_ticks']} ticks "
                    f"(by up to {-m['q_limit_margin_min_rad']:.4f} rad at t = {m['q_limit_margin_min_t']:.3f} s; "

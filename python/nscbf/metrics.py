@@ -191,6 +191,14 @@ class EpisodeMetrics:
             self._bump("tip_speed", tip_speed.max())
             self._add_count("tip_speed_violation", tip_speed > TIP_SPEED_LIMIT)
         self._prev["tip"] = tip[-1]
+        quat = np.asarray(series["tip_quat"], dtype=float)
+        if "quat" in self._prev:
+            quat = np.vstack([self._prev["quat"], quat])
+        if quat.shape[0] > 1:
+            turn_rate = quat_angle(quat[:-1], quat[1:]) / dt
+            self._bump("tip_turn_rate", turn_rate.max())
+            self._add_count("tip_turn_rate_violation", turn_rate > TIP_ANGULAR_SPEED_LIMIT)
+        self._prev["quat"] = quat[-1]
 
         centre, surface, closing = (_per_pair(series[k]) for k in ("centre", "surface", "closing"))
         n_parts, n_links = centre.shape[1:]
@@ -316,6 +324,8 @@ class EpisodeMetrics:
             "qd_limit_violation_ticks": c.get("over", 0),
             "speed_reflex_events": self.runs["over"].count,
             "tip_speed_violation_ticks": c.get("tip_speed_violation", 0),
+            "tip_angular_speed_max_rad_s": mx.get("tip_turn_rate", 0.0),
+            "tip_angular_speed_violation_ticks": c.get("tip_turn_rate_violation", 0),
         }
         if self.q_limits is not None:
             out["q_limit_margin_min_rad"] = self.q_margin.value
@@ -381,6 +391,8 @@ def compute_metrics(
 
 #: The Panda's Cartesian speed limit (m/s).
 TIP_SPEED_LIMIT = 1.7
+#: The Panda's rotational Cartesian speed limit (rad/s).
+TIP_ANGULAR_SPEED_LIMIT = 2.5
 #: k and d count as back to nominal within this fraction of it.
 RESTORED_TOL = 0.01
 

@@ -7,7 +7,8 @@ Episodes are paired by index; a pair counts only when both variants ran without 
 - joint speed: episodes with qd_limit_ratio_max > 1 (the Panda's qd_max), per variant, in all episodes and
   in those where the head never touched the robot (the scripted head is a kinematic body: MuJoCo's
   contact pushes the arm as hard as it takes, which no controller setting can bound);
-- tip speed: episodes with tip_speed_max_m_s > 1.7 m/s, per variant, likewise;
+- tip speed: episodes with tip_speed_max_m_s > 1.7 m/s, per variant, likewise; and with
+  tip_angular_speed_max_rad_s > 2.5 rad/s (the Panda's rotational limit), where the folder has it;
 - joint position: episodes with a joint beyond its position limit (q_limit_violation_ticks > 0: in
   MuJoCo's limit constraint, the mechanical stop), per variant, likewise, where the folder has it;
 - worse than nothing: ns_qp's h_min below no_qp's by more than 0.01 m/s and its d_min_m below no_qp's by
@@ -76,7 +77,10 @@ def criteria(folder: Path) -> dict[str, str]:
     for v, idx in (("ns_qp", 0), ("no_qp", 1)):
         free = [x for x in p if not x[idx].get("contacts")]
         for label, key, limit in (("joint speed > qd_max", "qd_limit_ratio_max", 1.0),
-                                  ("tip speed > 1.7 m/s", "tip_speed_max_m_s", 1.7)):
+                                  ("tip speed > 1.7 m/s", "tip_speed_max_m_s", 1.7),
+                                  ("tip turning > 2.5 rad/s", "tip_angular_speed_max_rad_s", 2.5)):
+            if p and key not in p[0][idx]:
+                continue  # a folder from before the metric
             out[f"{v}: {label}"] = _pct(sum((_num(x[idx], key) or 0) > limit for x in p), n)
             out[f"{v}: {label}, episodes without contact"] = _pct(sum((_num(x[idx], key) or 0) > limit for x in free),
                                                                   len(free))

@@ -33,6 +33,9 @@ RATES: dict[str, tuple[str, Callable[[Mapping[str, Any]], bool]]] = {
     "joint_speed_violation": ("a joint faster than its limit qd_max",
                               lambda m: m["qd_limit_ratio_max"] > INVARIANT_LIMITS["qd_limit_ratio_max"]),
     "tip_speed_violation": ("tip speed > 1.7 m/s", lambda m: m["tip_speed_max_m_s"] > INVARIANT_LIMITS["tip_speed_max_m_s"]),
+    # rows of campaigns run before the metric lack the key: they count as within
+    "tip_turn_rate_violation": ("tip turning faster than 2.5 rad/s",
+                                lambda m: (m.get("tip_angular_speed_max_rad_s") or 0) > INVARIANT_LIMITS["tip_angular_speed_max_rad_s"]),
     # the scripted head is a kinematic body: where it hits the arm, MuJoCo's contact shoves it as hard as it
     # takes, which no controller can bound; without contact a speed violation is the controller's doing
     "speed_violation_without_contact": (
