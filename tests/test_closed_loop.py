@@ -231,6 +231,19 @@ def test_speed_guard_keeps_the_joints_off_their_mechanical_stops(tmp_path: Path)
     assert guarded["qd_limit_ratio_max"] <= 0.95 * 1.01 and guarded["contacts"] == 0
 
 
+def test_speed_guard_anticipates_the_torque_rate_limit(tmp_path: Path) -> None:
+    """The hand turned 2.4 rad within 0.2 s at default settings: braking the shoulder (joint 1, the
+    heaviest) needs more torque change than 1 Nm per tick allows, so a guard that bounds only the
+    acceleration let it reach 1.05 x qd_max in MuJoCo. Each joint's acceleration is also bounded by what
+    half the rate limit can take back before the limit: every joint stays within qd_max."""
+    sc = scn.load(hand_turn_scenario(tmp_path, at=0.2))
+    m = runner.run_variants(sc, ["no_qp"], None, progress=False, record=False)[0].metrics
+    print(f"\n|qd| / qd_max: {m['qd_limit_ratio_max']:.3f}")
+    assert m["speed_guard_ticks"] > 0 and m["contacts"] == 0
+    assert m["qd_limit_ratio_max"] <= 1.0 and m["qd_limit_violation_ticks"] == 0
+    assert m["q_limit_violation_ticks"] == 0
+
+
 @pytest.mark.parametrize("reflex", ["log", "stop"])
 def test_position_reflex_is_logged_and_can_stop(tmp_path: Path, reflex: str) -> None:
     """The unguarded hand turn, slow enough (over 3 s) that no joint exceeds its speed limit, with `[plant]

@@ -127,6 +127,8 @@ impl Controller {
                         margin: settings.joint_limit_margin(),
                         deceleration: settings.joint_limit_deceleration(),
                     })
+                    // half the rate limit: the other joints' corrections share it
+                    .with_torque_rate(0.5 * settings.torque_rate_limit())
             });
         let nominal = NominalTelemetry {
             k_n: settings.nullspace_stiffness(),

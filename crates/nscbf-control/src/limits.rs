@@ -145,6 +145,8 @@ pub struct JointSpeedGuard {
     rate: f64,
     tip_limit: f64,
     position: Option<PositionLimits>,
+    /// Torque change per second the guard may count on for braking (Nm/s), if it anticipates the rate limit.
+    torque_rate: Option<f64>,
 }
 
 /// The joints' position limits as the guard keeps them: each joint may approach `q_max - margin` (and
@@ -205,12 +207,37 @@ impl JointSpeedGuard {
     /// `limit`: per-joint speed limit (rad/s, > 0); `tip_limit`: the tip's linear speed limit (m/s, > 0;
     /// infinity: none); `rate`: how fast a speed may close its gap to its limit (1/s).
     pub fn new(limit: Vec7, tip_limit: f64, rate: f64) -> Self {
-        Self { limit, rate, tip_limit, position: None }
+        Self { limit, rate, tip_limit, position: None, torque_rate: None }
+    }
+
+    /// The same guard anticipating a torque rate limit: each joint's acceleration toward its speed limit is
+    /// also bounded by sqrt(2 J_i (limit_i - |qd_i|)), the acceleration it can still take back before the
+    /// limit at the jerk J_i = `torque_rate` / max_k |M_ki| that changing its own acceleration alone costs
+    /// (the torque M e_i per unit of it).
+    pub fn with_torque_rate(self, torque_rate: f64) -> Self {
+        Self { torque_rate: Some(torque_rate), ..self }
     }
 
     /// The same guard keeping the joints inside their position limits as well ([`PositionLimits`]).
     pub fn with_position_limits(self, position: PositionLimits) -> Self {
         Self { position: Some(position), ..self }
+    }
+
+    /// [`JointSpeedGuard::bounds`] tightened by the rate limit's anticipation where the guard has it
+    /// ([`JointSpeedGuard::with_torque_rate`]; M the mass matrix at q). lo <= hi.
+    pub fn acceleration_bounds(&self, q: &Vec7, qd: &Vec7, mass: &Mat7) -> (Vec7, Vec7) {
+        let (mut lo, mut hi) = self.bounds(q, qd);
+        if let Some(rate) = self.torque_rate {
+            for i in 0..7 {
+                let jerk = rate / mass.column(i).amax();
+                let up = (2.0 * jerk * (self.limit[i] - qd[i]).max(0.0)).sqrt();
+                let down = (2.0 * jerk * (self.limit[i] + qd[i]).max(0.0)).sqrt();
+                // only ever tightening (up, down >= 0: never past 0, the speed bounds' rule), keeping lo <= hi
+                hi[i] = hi[i].min(up).max(lo[i]);
+                lo[i] = lo[i].max(-down).min(hi[i]);
+            }
+        }
+        (lo, hi)
     }
 
     /// The acceleration bounds [lo, hi] of every joint at (q, qd); lo <= hi. The speed bounds stop at 0 (a
@@ -252,7 +279,7 @@ impl JointSpeedGuard {
     #[allow(clippy::too_many_arguments)] // the state and the model's terms at it, all needed, none derivable
     pub fn apply(&self, tau: &Vec7, q: &Vec7, qd: &Vec7, mass: &Mat7, mass_inv: &Mat7, coriolis_qd: &Vec7, tip: &TipMotion) -> Guarded {
         let a = mass_inv * (tau - coriolis_qd);
-        let (lo, hi) = self.bounds(q, qd);
+        let (lo, hi) = self.acceleration_bounds(q, qd, mass);
         let speed = tip.velocity.norm();
         let projected = if speed > TIP_SPEED_FLOOR && self.tip_limit.is_finite() {
             let dir = tip.velocity / speed;
@@ -432,6 +459,41 @@ mod tests {
         let free = JointSpeedGuard::new(model.qd_max() * 0.95, f64::INFINITY, 20.0);
         let qd = Vec7::from_element(0.3);
         assert_eq!(guard.bounds(&model.q_mid(), &qd), free.bounds(&model.q_mid(), &qd));
+    }
+
+    #[test]
+    fn the_rate_anticipation_caps_what_cannot_be_taken_back_in_time() {
+        // With J_i = rate / max_k |M_ki|, a joint accelerating at a toward its limit needs a^2 / (2 J_i) of
+        // speed to stop accelerating: the upper bound never exceeds sqrt(2 J_i (limit - qd)), the lower
+        // never falls below -sqrt(2 J_i (limit + qd)), both keep 0 inside where the plain bounds do, and
+        // they are the plain bounds wherever those are tighter.
+        use crate::controller::test_support::panda;
+        let model = panda();
+        let mut data = RobotData::new(&model);
+        let limit = model.qd_max() * 0.95;
+        let plain = JointSpeedGuard::new(limit, f64::INFINITY, 20.0);
+        let rate = 500.0;
+        let guard = plain.with_torque_rate(rate);
+        let mut rng = StdRng::seed_from_u64(24);
+        let (mut tightened, mut kept) = (0, 0);
+        for _ in 0..2000 {
+            let (q, qd, _, _, _) = random_state(&model, &mut data, &limit, 1.0, &mut rng);
+            let (lo0, hi0) = plain.bounds(&q, &qd);
+            let (lo, hi) = guard.acceleration_bounds(&q, &qd, &data.mass);
+            for i in 0..7 {
+                let jerk = rate / (0..7).map(|k| data.mass[(k, i)].abs()).fold(0.0, f64::max);
+                let up = (2.0 * jerk * (limit[i] - qd[i]).max(0.0)).sqrt();
+                assert!(lo[i] <= hi[i] && lo[i] <= 0.0 && hi[i] >= 0.0);
+                assert!(hi[i] <= hi0[i] && lo[i] >= lo0[i], "the anticipation only tightens");
+                assert!((hi[i] - hi0[i].min(up)).abs() <= 1e-12 * (1.0 + up), "joint {i}: {} vs {}", hi[i], hi0[i].min(up));
+                if up < hi0[i] {
+                    tightened += 1;
+                } else {
+                    kept += 1;
+                }
+            }
+        }
+        assert!(tightened > 1000 && kept > 1000, "{tightened} tightened, {kept} kept: the sample tests little");
     }
 
     #[test]
