@@ -264,25 +264,22 @@ impl Controller {
         // the arm back is no reason to cut the torque.
         let tau_motion = u_nominal + tau_qp;
         let tau_ext = self.observer.estimate(&data.mass, qd);
-        let tip = TipMotion::of(data, qd);
-        let guarded = self
-            .speed_guard
-            .map(|g| g.apply(&(tau_motion + tau_ext), q, qd, &data.mass, &mass_inv, &data.coriolis_qd, &tip))
-            .unwrap_or(Guarded { correction: Vec7::zeros(), guarded: 0 });
         // The torque the arm keeps under the rate limit is last tick's, whose acceleration at this state may
         // already break the guard's bounds (they tighten as a joint speeds up): bring it inside them first,
-        // so that the rate limit never starves the guard's correction in favour of the laws' request.
-        let hold = match &self.speed_guard {
+        // so that the rate limit never starves the guard's correction in favour of the laws' request. Both
+        // are checked against the same bounds, computed once.
+        let last = *self.limiter.last();
+        let (guarded, hold) = match &self.speed_guard {
             Some(g) => {
-                let last = *self.limiter.last();
-                let held = g.apply(&(last - data.gravity + tau_ext), q, qd, &data.mass, &mass_inv, &data.coriolis_qd, &tip);
-                last + held.correction
+                let frame = g.frame(q, qd, &data.mass, &TipMotion::of(data, qd));
+                let check = |tau: &Vec7| g.apply(&frame, &(tau + tau_ext), &data.mass, &mass_inv, &data.coriolis_qd);
+                (check(&tau_motion), last + check(&(last - data.gravity)).correction)
             }
-            None => *self.limiter.last(),
+            None => (Guarded { correction: Vec7::zeros(), guarded: 0 }, last),
         };
         // Where the guard binds, the saturation scales the request too: clipping it joint by joint would undo
         // the guard's coupled correction.
-        let binds = guarded.guarded > 0 || hold != *self.limiter.last();
+        let binds = guarded.guarded > 0 || hold != last;
         let limited = self.limiter.apply_holding(&(tau_motion + guarded.correction + data.gravity), &hold, binds);
         finite_computed("commanded torque", limited.tau.as_slice(), t)?;
 

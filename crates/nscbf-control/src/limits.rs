@@ -183,6 +183,15 @@ pub struct Guarded {
     pub guarded: u32,
 }
 
+/// The guard's bounds at one state ([`JointSpeedGuard::frame`]): every joint's acceleration in [lo, hi],
+/// and where the tip moves, its half-space w.a <= b (d|v|/dt within its bound).
+#[derive(Debug, Clone, Copy)]
+pub struct GuardFrame {
+    lo: Vec7,
+    hi: Vec7,
+    tip: Option<(Vec7, f64)>,
+}
+
 /// The tip's linear motion at the state the guard acts on: J_v (the tip Jacobian's translational rows),
 /// v = J_v qd and Jdot_v qd.
 #[derive(Debug, Clone, Copy)]
@@ -273,21 +282,27 @@ impl JointSpeedGuard {
         (lo, hi)
     }
 
-    /// The correction of `tau` (gravity excluded, the estimated external torque included) at (q, qd),
-    /// with the mass matrix, its inverse, the Coriolis and centrifugal torque C qd and the tip's motion at
-    /// that state.
-    #[allow(clippy::too_many_arguments)] // the state and the model's terms at it, all needed, none derivable
-    pub fn apply(&self, tau: &Vec7, q: &Vec7, qd: &Vec7, mass: &Mat7, mass_inv: &Mat7, coriolis_qd: &Vec7, tip: &TipMotion) -> Guarded {
-        let a = mass_inv * (tau - coriolis_qd);
+    /// The guard's bounds at one state (q, qd), with the mass matrix and the tip's motion there: computed
+    /// once per tick, then applied to every torque the tick checks ([`JointSpeedGuard::apply`]).
+    pub fn frame(&self, q: &Vec7, qd: &Vec7, mass: &Mat7, tip: &TipMotion) -> GuardFrame {
         let (lo, hi) = self.acceleration_bounds(q, qd, mass);
         let speed = tip.velocity.norm();
-        let projected = if speed > TIP_SPEED_FLOOR && self.tip_limit.is_finite() {
+        let tip = (speed > TIP_SPEED_FLOOR && self.tip_limit.is_finite()).then(|| {
             let dir = tip.velocity / speed;
-            let w = tip.jacobian.transpose() * dir;
             let b = (self.rate * (self.tip_limit - speed)).max(0.0) - dir.dot(&tip.bias_acceleration);
-            project_box_halfspace(&a, &lo, &hi, &w, b)
-        } else {
-            Projected { a: a.zip_zip_map(&lo, &hi, |x, l, h| x.clamp(l, h)), halfspace_binds: false }
+            (tip.jacobian.transpose() * dir, b)
+        });
+        GuardFrame { lo, hi, tip }
+    }
+
+    /// The correction of `tau` (gravity excluded, the estimated external torque included) at the state of
+    /// `frame`, with the mass matrix, its inverse and the Coriolis and centrifugal torque C qd there.
+    pub fn apply(&self, frame: &GuardFrame, tau: &Vec7, mass: &Mat7, mass_inv: &Mat7, coriolis_qd: &Vec7) -> Guarded {
+        let a = mass_inv * (tau - coriolis_qd);
+        let (lo, hi) = (&frame.lo, &frame.hi);
+        let projected = match &frame.tip {
+            Some((w, b)) => project_box_halfspace(&a, lo, hi, w, *b),
+            None => Projected { a: a.zip_zip_map(lo, hi, |x, l, h| x.clamp(l, h)), halfspace_binds: false },
         };
         let mut guarded = u32::from(projected.halfspace_binds);
         for i in 0..7 {
@@ -523,9 +538,10 @@ mod tests {
             let request = last + Vec7::from_fn(|_, _| rng.random_range(-40.0..40.0));
             // apply_holding with hold = last is apply, bit for bit
             assert_eq!(l.apply_holding(&request, &last, false), l.apply(&request));
-            let g_req = guard.apply(&(request - data.gravity), &q, &qd, &data.mass, &m_inv, &c_qd, &tip);
+            let frame = guard.frame(&q, &qd, &data.mass, &tip);
+            let g_req = guard.apply(&frame, &(request - data.gravity), &data.mass, &m_inv, &c_qd);
             let target = request + g_req.correction;
-            let hold = last + guard.apply(&(last - data.gravity), &q, &qd, &data.mass, &m_inv, &c_qd, &tip).correction;
+            let hold = last + guard.apply(&frame, &(last - data.gravity), &data.mass, &m_inv, &c_qd).correction;
             let r = l.apply_holding(&target, &hold, true);
             for i in 0..7 {
                 assert!(r.tau[i].abs() <= l.tau_limit[i] * (1.0 + 1e-12));
@@ -564,11 +580,11 @@ mod tests {
             let (q, qd, m_inv, c_qd, tip) = random_state(&model, &mut data, &limit, 1.1, &mut rng);
             // torques asking for accelerations of up to 30 rad/s^2, against bounds of ~4 .. 90 rad/s^2
             let tau = data.mass * Vec7::from_fn(|_, _| rng.random_range(-30.0..30.0)) + c_qd;
-            let g = guard.apply(&tau, &q, &qd, &data.mass, &m_inv, &c_qd, &tip);
+            let g = guard.apply(&guard.frame(&q, &qd, &data.mass, &tip), &tau, &data.mass, &m_inv, &c_qd);
             let v = tip.velocity.norm();
             let a_tip = |tau: &Vec7| tip.velocity.dot(&(tip.jacobian * (m_inv * (tau - c_qd)) + tip.bias_acceleration)) / v;
             if a_tip(&(tau + g.correction)) <= rate * (0.95 * 1.7 - v) {
-                assert_eq!(with_tip.apply(&tau, &q, &qd, &data.mass, &m_inv, &c_qd, &tip), g);
+                assert_eq!(with_tip.apply(&with_tip.frame(&q, &qd, &data.mass, &tip), &tau, &data.mass, &m_inv, &c_qd), g);
             }
             let a = m_inv * (tau - c_qd);
             let a_new = m_inv * (tau + g.correction - c_qd);
@@ -675,7 +691,7 @@ mod tests {
             }
             tried += 1;
             let tau = data.mass * Vec7::from_fn(|_, _| rng.random_range(-30.0..30.0)) + c_qd;
-            let g = guard.apply(&tau, &q, &qd, &data.mass, &m_inv, &c_qd, &tip);
+            let g = guard.apply(&guard.frame(&q, &qd, &data.mass, &tip), &tau, &data.mass, &m_inv, &c_qd);
             let a_new = m_inv * (tau + g.correction - c_qd);
             // d|v|/dt by a finite difference of the tip velocity along the corrected acceleration (qd + h a,
             // q + h qd): independent of the Jacobian-rate term the guard uses.
