@@ -126,6 +126,7 @@ impl Controller {
                         q_max: *model.q_max(),
                         margin: settings.joint_limit_margin(),
                         deceleration: settings.joint_limit_deceleration(),
+                        approach_gain: 0.5 / dt,
                     })
                     // half the rate limit: the other joints' corrections share it
                     .with_torque_rate(0.5 * settings.torque_rate_limit())

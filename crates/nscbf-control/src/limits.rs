@@ -151,9 +151,13 @@ pub struct JointSpeedGuard {
 
 /// The joints' position limits as the guard keeps them: each joint may approach `q_max - margin` (and
 /// `q_min + margin`) no faster than it can still brake at `deceleration` before it: its speed toward the
-/// limit is bounded by s(delta) = sqrt(2 deceleration delta), delta the distance left, and that speed bound is
-/// a barrier like the joint's speed limit (with s's own rate of change fed forward, so that a joint riding
-/// the bound brakes at exactly `deceleration`).
+/// limit is bounded by s(delta) = min(sqrt(2 deceleration delta), approach_gain delta), delta the distance
+/// left, and that speed bound is a barrier like the joint's speed limit (with s's own rate of change fed
+/// forward, so that a joint riding the bound brakes at exactly `deceleration`, and within the last
+/// 2 deceleration / approach_gain^2 settles exponentially at `approach_gain`). The linear tail is there
+/// because sqrt's slope, the feedforward's gain on the joint's speed, is unbounded at the margin: at a
+/// gain beyond the control rate a joint held there (pushed into it by gravity or the task) rang from tick
+/// to tick.
 #[derive(Debug, Clone, Copy)]
 pub struct PositionLimits {
     /// Lower position limits (rad).
@@ -164,11 +168,26 @@ pub struct PositionLimits {
     pub margin: f64,
     /// The braking deceleration planned with (rad/s^2).
     pub deceleration: f64,
+    /// The braking curve's largest slope (1/s), at the margin: half the control rate keeps the discrete
+    /// loop from ringing (at a slope g a joint riding the bound changes its speed by g dt of it per tick)
+    /// and still brakes a joint that starts inside its braking distance in time.
+    pub approach_gain: f64,
 }
 
-/// Below this braking speed (rad/s) s(delta) is taken as this: the feedforward A / s stays finite at the
-/// margin, where a joint moving on toward the limit gets a braking bound of thousands of rad/s^2.
-const BRAKING_SPEED_FLOOR: f64 = 1e-3;
+impl PositionLimits {
+    /// The braking speed s(delta) and its slope ds/ddelta at a distance `delta` (rad) from the margin;
+    /// 0 and the linear tail's slope at or past it.
+    fn braking(&self, delta: f64) -> (f64, f64) {
+        let (a, g) = (self.deceleration, self.approach_gain);
+        let delta = delta.max(0.0);
+        if delta * g * g <= 2.0 * a {
+            (g * delta, g)
+        } else {
+            let s = (2.0 * a * delta).sqrt();
+            (s, a / s)
+        }
+    }
+}
 
 /// Below this tip speed (m/s) the direction v^ is not defined well enough to bound d|v|/dt; the tip's
 /// bound, tens of m/s^2 there, cannot bind anyway.
@@ -256,17 +275,16 @@ impl JointSpeedGuard {
         let mut lo = Vec7::from_fn(|i, _| (-self.rate * (self.limit[i] + qd[i])).min(0.0));
         let mut hi = Vec7::from_fn(|i, _| (self.rate * (self.limit[i] - qd[i])).max(0.0));
         if let Some(p) = &self.position {
-            let a = p.deceleration;
             for i in 0..7 {
-                let s_up = (2.0 * a * (p.q_max[i] - p.margin - q[i]).max(0.0)).sqrt().max(BRAKING_SPEED_FLOOR);
-                let s_lo = (2.0 * a * (q[i] - p.q_min[i] - p.margin).max(0.0)).sqrt().max(BRAKING_SPEED_FLOOR);
+                let (s_up, slope_up) = p.braking(p.q_max[i] - p.margin - q[i]);
+                let (s_lo, slope_lo) = p.braking(q[i] - p.q_min[i] - p.margin);
                 if s_up < self.limit[i] {
-                    // b = s_up(q) - qd >= 0 with db/dt >= -rate b, ds_up/dt = -(a / s_up) qd
-                    hi[i] = hi[i].min(self.rate * (s_up - qd[i]) - a / s_up * qd[i]);
+                    // b = s_up(q) - qd >= 0 with db/dt >= -rate b, ds_up/dt = -slope_up qd
+                    hi[i] = hi[i].min(self.rate * (s_up - qd[i]) - slope_up * qd[i]);
                 }
                 if s_lo < self.limit[i] {
-                    // b = s_lo(q) + qd >= 0 with db/dt >= -rate b, ds_lo/dt = (a / s_lo) qd
-                    lo[i] = lo[i].max(-self.rate * (s_lo + qd[i]) - a / s_lo * qd[i]);
+                    // b = s_lo(q) + qd >= 0 with db/dt >= -rate b, ds_lo/dt = slope_lo qd
+                    lo[i] = lo[i].max(-self.rate * (s_lo + qd[i]) - slope_lo * qd[i]);
                 }
                 if lo[i] > hi[i] {
                     // only where both limits are within reach at once, or a speed bound disagrees: brake
@@ -445,23 +463,29 @@ mod tests {
         // start already inside the braking distance). lo <= hi everywhere.
         use crate::controller::test_support::panda;
         let model = panda();
-        let p = PositionLimits { q_min: *model.q_min(), q_max: *model.q_max(), margin: 0.03, deceleration: 5.0 };
-        let guard = JointSpeedGuard::new(model.qd_max() * 0.95, f64::INFINITY, 20.0).with_position_limits(p);
         let dt = 1e-3;
+        let p = PositionLimits { q_min: *model.q_min(), q_max: *model.q_max(), margin: 0.03, deceleration: 5.0, approach_gain: 0.5 / dt };
+        let guard = JointSpeedGuard::new(model.qd_max() * 0.95, f64::INFINITY, 20.0).with_position_limits(p);
         for start in [0.05, 0.2, 0.5, 1.0] {
             for v0 in [0.0, 0.5, 1.0, 2.0] {
                 let mut q = model.q_mid();
                 q[3] = model.q_max()[3] - start; // the elbow, whose upper limit is the stretched arm
                 let mut qd = Vec7::zeros();
                 qd[3] = v0;
+                let mut reversals = 0;
                 for _ in 0..5000 {
                     let (lo, hi) = guard.bounds(&q, &qd);
                     assert!((0..7).all(|i| lo[i] <= hi[i]), "lo > hi at q4 = {}, qd4 = {}", q[3], qd[3]);
+                    let before = qd[3];
                     qd[3] += hi[3] * dt;
                     q[3] += qd[3] * dt;
+                    reversals += usize::from(before * qd[3] < 0.0);
                 }
+                // held at the margin by the push, the joint settles: it does not ring from tick to tick (a
+                // braking curve whose slope exceeds the control rate reverses the speed every tick)
+                assert!(reversals <= 1, "start {start} rad away at {v0} rad/s: the speed reversed {reversals} times");
                 let overshoot = q[3] - (model.q_max()[3] - 0.03);
-                // a start inside its braking distance sqrt(v0^2 / 2A) brakes harder than A, still in time
+                // a start inside its braking distance v0^2 / 2A brakes harder than A, still in time
                 assert!(overshoot < 2e-3, "start {start} rad away at {v0} rad/s: {overshoot} rad past the margin");
                 assert!(qd[3].abs() < 1e-2, "not at rest: {} rad/s", qd[3]);
             }
@@ -470,7 +494,7 @@ mod tests {
         let mut q = model.q_mid();
         q[3] = model.q_max()[3] - 0.01;
         let (_, hi) = guard.bounds(&q, &Vec7::zeros());
-        assert!(hi[3] <= 20.0 * BRAKING_SPEED_FLOOR + 1e-12);
+        assert!(hi[3] <= 0.0, "{}", hi[3]);
         let free = JointSpeedGuard::new(model.qd_max() * 0.95, f64::INFINITY, 20.0);
         let qd = Vec7::from_element(0.3);
         assert_eq!(guard.bounds(&model.q_mid(), &qd), free.bounds(&model.q_mid(), &qd));
