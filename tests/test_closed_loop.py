@@ -198,13 +198,14 @@ def test_speed_guard_holds_the_tip_speed_toward_a_far_reference(tmp_path: Path) 
         assert m["task_error_final_m"] < 0.005
 
 
-def hand_turn_scenario(tmp_path: Path, at: float = 0.5) -> Path:
-    """The hand turned 2.4 rad about its axis by t = `at` s: joint 7 (at 0.8 rad, limit 2.8973) would have
-    to pass its limit."""
+def hand_turn_scenario(tmp_path: Path, at: float = 0.5, angle: float = 2.4) -> Path:
+    """The hand turned `angle` rad about its axis by t = `at` s; at 2.4 rad joint 7 (at 0.8 rad, limit
+    2.8973) would have to pass its limit."""
     q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
     probe = scn.load(scenario_file(tmp_path, q0=q0, duration=0.1, task=""))
     pose0 = np.asarray(scn.load_model(probe).pose(q0))
-    r = pose0[:3, :3] @ np.array([[np.cos(2.4), -np.sin(2.4), 0], [np.sin(2.4), np.cos(2.4), 0], [0, 0, 1]])
+    c, s = np.cos(angle), np.sin(angle)
+    r = pose0[:3, :3] @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
     rpy = [float(np.arctan2(r[2, 1], r[2, 2])), float(-np.arcsin(r[2, 0])), float(np.arctan2(r[1, 0], r[0, 0]))]
     return scenario_file(tmp_path, q0=q0, duration=at + 2.5, name="turn",
                          task=f"{{ t = {at}, position = {pose0[:3, 3].tolist()}, rpy = {rpy} }}")
@@ -242,6 +243,25 @@ def test_speed_guard_anticipates_the_torque_rate_limit(tmp_path: Path) -> None:
     assert m["speed_guard_ticks"] > 0 and m["contacts"] == 0
     assert m["qd_limit_ratio_max"] <= 1.0 and m["qd_limit_violation_ticks"] == 0
     assert m["q_limit_violation_ticks"] == 0
+
+
+def test_speed_guard_holds_the_tip_rotation_in_a_fast_hand_turn(tmp_path: Path) -> None:
+    """The hand turned 1.5 rad (within joint 7's range) within 0.2 s (hand_turn_scenario): in MuJoCo (the
+    turn rate of its true tip orientations) the Cartesian impedance turns the tip faster than the Panda's
+    2.5 rad/s without the rotational bound; with it (the default) the tip turns within the guard's 0.95 x
+    2.5 rad/s, in both variants, every joint within qd_max and off its stops, and the hand still arrives."""
+    sc = scn.load(hand_turn_scenario(tmp_path, at=0.2, angle=1.5))
+    off = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), tip_angular_speed_max=1e3))
+    unbounded = runner.run_variants(off, ["no_qp"], None, progress=False, record=False)[0].metrics
+    res = {r.variant: r.metrics for r in runner.run_variants(sc, ["no_qp", "ns_qp"], None, progress=False, record=False)}
+    print(f"\ntip turn rate: {unbounded['tip_angular_speed_max_rad_s']:.2f} rad/s without the bound, "
+          + ", ".join(f"{v} {m['tip_angular_speed_max_rad_s']:.3f} rad/s" for v, m in res.items()) + " with it")
+    assert unbounded["tip_angular_speed_max_rad_s"] > 2.5 and unbounded["tip_angular_speed_violation_ticks"] > 0
+    for m in res.values():
+        assert m["contacts"] == 0 and m["speed_guard_ticks"] > 0
+        assert m["tip_angular_speed_max_rad_s"] <= 0.95 * 2.5 * 1.01 and m["tip_angular_speed_violation_ticks"] == 0
+        assert m["qd_limit_ratio_max"] <= 1.0 and m["q_limit_violation_ticks"] == 0
+        assert m["task_error_final_rad"] < 0.01 and m["task_error_final_m"] < 0.005
 
 
 @pytest.mark.parametrize("reflex", ["log", "stop"])

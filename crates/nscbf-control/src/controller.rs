@@ -121,6 +121,7 @@ impl Controller {
             .then(|| {
                 let fraction = settings.speed_guard_fraction();
                 JointSpeedGuard::new(model.qd_max() * fraction, settings.tip_speed_max() * fraction, settings.speed_guard_rate())
+                    .with_tip_rotation_limit(settings.tip_angular_speed_max() * fraction)
                     .with_position_limits(PositionLimits {
                         q_min: *model.q_min(),
                         q_max: *model.q_max(),
@@ -777,7 +778,13 @@ mod tests {
         // 0.95 qd_max (to the 1 kHz steps), and the tip still arrives.
         let (mut peak, mut joint_peak) = ([0.0f64; 2], [0.0f64; 2]);
         for (k, tip_speed_max) in [1e3, 1.7].into_iter().enumerate() {
-            let settings = ControllerSettings::builder().variant(Variant::NoQp).tip_speed_max(tip_speed_max).build().unwrap();
+            // without the tip's bounds: the rotational one off too (it slows this step as well)
+            let settings = ControllerSettings::builder()
+                .variant(Variant::NoQp)
+                .tip_speed_max(tip_speed_max)
+                .tip_angular_speed_max(if k == 0 { 1e3 } else { 2.5 })
+                .build()
+                .unwrap();
             let shift = |r: &mut TaskReference| r.position += Vector3::new(0.1, 0.4, -0.2);
             let c = rigid_body_run(settings, Vec7::from_column_slice(&Q_TOOL_DOWN), shift, 2000, |model, data, q, qd| {
                 model.update_kinematics(data, q);
@@ -795,6 +802,34 @@ mod tests {
         assert!(joint_peak[1] <= 0.95 * 1.01, "with the tip's bound a joint reached {} x qd_max", joint_peak[1]);
         assert!(peak[0] > 1.7, "the case does not exceed 1.7 m/s without the tip's bound ({})", peak[0]);
         assert!(peak[1] <= 0.95 * 1.7 * 1.01, "with the tip's bound: {} m/s", peak[1]);
+    }
+
+    #[test]
+    fn speed_guard_holds_the_tip_rotation_where_the_impedance_demands_more() {
+        // The hand turned 1.2 rad about its axis (within joint 7's range): the Cartesian impedance turns the
+        // tip past the Panda's 2.5 rad/s with every joint within its limit; with the rotational bound (the
+        // default) it stays within 0.95 of 2.5 rad/s and the hand still arrives.
+        let (mut peak, mut joint_peak) = ([0.0f64; 2], [0.0f64; 2]);
+        for (k, limit) in [1e3, 2.5].into_iter().enumerate() {
+            let settings = ControllerSettings::builder().variant(Variant::NoQp).tip_angular_speed_max(limit).build().unwrap();
+            let turn = |r: &mut TaskReference| r.orientation *= nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 1.2);
+            let c = rigid_body_run(settings, Vec7::from_column_slice(&Q_TOOL_DOWN), turn, 2000, |model, data, q, qd| {
+                model.update_kinematics(data, q);
+                peak[k] = peak[k].max((data.jacobian.fixed_rows::<3>(3) * qd).norm());
+                joint_peak[k] = joint_peak[k].max(speed_ratio(model, qd));
+            });
+            if k == 1 {
+                let err = c.telemetry().nominal.task_error_norm_rad;
+                assert!(err < 0.01, "the hand did not arrive: {err} rad");
+            }
+        }
+        eprintln!(
+            "peak tip rotation: {:.2} rad/s without the bound, {:.3} rad/s with it (joints: {:.3}, {:.3} x qd_max)",
+            peak[0], peak[1], joint_peak[0], joint_peak[1]
+        );
+        assert!(peak[0] > 2.5, "the case does not exceed 2.5 rad/s without the bound ({})", peak[0]);
+        assert!(peak[1] <= 0.95 * 2.5 * 1.01, "with the bound: {} rad/s", peak[1]);
+        assert!(joint_peak[1] <= 0.95 * 1.01, "with the bound a joint reached {} x qd_max", joint_peak[1]);
     }
 
     #[test]

@@ -124,26 +124,28 @@ impl TorqueLimiter {
     }
 }
 
-/// Speed guard: a barrier on each joint's speed and on the tip's linear speed, enforced on the commanded
-/// acceleration. With the model's acceleration a = M^-1 (tau - C qd) (tau without gravity, which the
-/// command cancels), each joint keeps min(-rate (limit_i + qd_i), 0) <= a_i <= max(rate (limit_i - qd_i), 0),
+/// Speed guard: a barrier on each joint's speed and on the tip's linear and angular speed, enforced on the
+/// commanded acceleration. With the model's acceleration a = M^-1 (tau - C qd) (tau without gravity, which
+/// the command cancels), each joint keeps min(-rate (limit_i + qd_i), 0) <= a_i <= max(rate (limit_i - qd_i), 0),
 /// so that no command drives |qd_i| toward limit_i faster than exponentially, and the tip, at linear
-/// velocity v = J_v qd, keeps d|v|/dt = v^.(J_v a + Jdot_v qd) <= max(rate (tip_limit - |v|), 0). The bounds
+/// velocity v = J_v qd, keeps d|v|/dt = v^.(J_v a + Jdot_v qd) <= max(rate (tip_limit - |v|), 0), and likewise
+/// its angular velocity w = J_w qd against `tip_rotation_limit`. The bounds
 /// stop at 0: a joint (or tip) beyond its limit got there by an external force (in the simulation, a
 /// person's push), and the guard then only keeps the command from accelerating it further; braking it would
 /// make the arm resist the push, which raised the contact's severity in campaigns.
 ///
-/// The corrected acceleration is the point of the joint box and the tip's half-space nearest to a
-/// (Euclidean in a, [`project_box_halfspace`]) and the torque is corrected by M (a* - a). Where the tip's
-/// bound does not bind this is the joint-wise clamp: the clamped joints get exactly their bound, every other
-/// joint keeps its acceleration, and a torque whose accelerations are inside the bounds passes unchanged.
-/// Where it binds, every joint that is not at a bound gives up acceleration in proportion to how much it
-/// moves the tip along v.
+/// The corrected acceleration is the point of the joint box and the tip's half-spaces nearest to a
+/// (Euclidean in a, [`project_box_halfspace`], [`project_box_two_halfspaces`]) and the torque is corrected
+/// by M (a* - a). Where the tip's bounds do not bind this is the joint-wise clamp: the clamped joints get
+/// exactly their bound, every other joint keeps its acceleration, and a torque whose accelerations are
+/// inside the bounds passes unchanged. Where one binds, every joint that is not at a bound gives up
+/// acceleration in proportion to how much it moves the tip along v (or w).
 #[derive(Debug, Clone, Copy)]
 pub struct JointSpeedGuard {
     limit: Vec7,
     rate: f64,
     tip_limit: f64,
+    tip_rotation_limit: f64,
     position: Option<PositionLimits>,
     /// Torque change per second the guard may count on for braking (Nm/s), if it anticipates the rate limit.
     torque_rate: Option<f64>,
@@ -189,45 +191,75 @@ impl PositionLimits {
     }
 }
 
-/// Below this tip speed (m/s) the direction v^ is not defined well enough to bound d|v|/dt; the tip's
-/// bound, tens of m/s^2 there, cannot bind anyway.
-const TIP_SPEED_FLOOR: f64 = 1e-6;
+/// The tip's bounds act only above this fraction of their limit. Below it the bound (rate x more than half
+/// the limit: 16 m/s^2, 24 rad/s^2) is far from any speed the next ticks can reach, but a large request
+/// can still exceed it, and the direction v^ it cuts along is then the encoders' noise: with 5 mrad/s of it
+/// (fault_joint_noise) the rotational bound cut a reference step's wrist accelerations along a random
+/// direction each tick and turned the tip at 0.29 rad/s instead of 0.05.
+const TIP_BOUND_ACTIVATION: f64 = 0.5;
 
 /// What one application of the guard did.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Guarded {
     /// The torque correction M (a* - a) to add (zero when nothing binds).
     pub correction: Vec7,
-    /// Bounds that bind: joints at a bound, plus one when the tip's bound binds.
+    /// Bounds that bind: joints at a bound, plus one for each of the tip's bounds (linear, angular) that binds.
     pub guarded: u32,
 }
 
 /// The guard's bounds at one state ([`JointSpeedGuard::frame`]): every joint's acceleration in [lo, hi],
-/// and where the tip moves, its half-space w.a <= b (d|v|/dt within its bound).
+/// and where the tip moves (turns), its half-space w.a <= b (d|v|/dt, d|w|/dt within its bound).
 #[derive(Debug, Clone, Copy)]
 pub struct GuardFrame {
     lo: Vec7,
     hi: Vec7,
-    tip: Option<(Vec7, f64)>,
+    linear: Option<(Vec7, f64)>,
+    angular: Option<(Vec7, f64)>,
 }
 
-/// The tip's linear motion at the state the guard acts on: J_v (the tip Jacobian's translational rows),
-/// v = J_v qd and Jdot_v qd.
+/// Three rows of the tip's motion: their Jacobian J_r, velocity J_r qd and bias acceleration Jdot_r qd.
+#[derive(Debug, Clone, Copy)]
+pub struct TipRows {
+    /// J_r, three rows of the tip Jacobian.
+    pub jacobian: Mat3x7,
+    /// J_r qd (m/s or rad/s).
+    pub velocity: Vector3<f64>,
+    /// Jdot_r qd, the acceleration at qdd = 0 (m/s^2 or rad/s^2).
+    pub bias_acceleration: Vector3<f64>,
+}
+
+impl TipRows {
+    fn of(data: &RobotData, qd: &Vec7, first: usize) -> Self {
+        let jacobian: Mat3x7 = data.jacobian.fixed_rows::<3>(first).into_owned();
+        Self { jacobian, velocity: jacobian * qd, bias_acceleration: data.jdot_qd.fixed_rows::<3>(first).into_owned() }
+    }
+
+    /// d|v|/dt = v^.(J_r a + Jdot_r qd) <= max(rate (limit - |v|), 0) as the half-space w.a <= b, once the
+    /// speed is above [`TIP_BOUND_ACTIVATION`] of the limit (None below, or for an infinite limit).
+    fn speed_halfspace(&self, limit: f64, rate: f64) -> Option<(Vec7, f64)> {
+        let speed = self.velocity.norm();
+        (limit.is_finite() && speed > TIP_BOUND_ACTIVATION * limit).then(|| {
+            let dir = self.velocity / speed;
+            let b = (rate * (limit - speed)).max(0.0) - dir.dot(&self.bias_acceleration);
+            (self.jacobian.transpose() * dir, b)
+        })
+    }
+}
+
+/// The tip's motion at the state the guard acts on: its translational rows (v = J_v qd) and its rotational
+/// ones (w = J_w qd).
 #[derive(Debug, Clone, Copy)]
 pub struct TipMotion {
-    /// J_v, the tip Jacobian's translational rows.
-    pub jacobian: Mat3x7,
-    /// v = J_v qd (m/s).
-    pub velocity: Vector3<f64>,
-    /// Jdot_v qd, the tip's linear acceleration at qdd = 0 (m/s^2).
-    pub bias_acceleration: Vector3<f64>,
+    /// J_v, v, Jdot_v qd.
+    pub linear: TipRows,
+    /// J_w, w, Jdot_w qd.
+    pub angular: TipRows,
 }
 
 impl TipMotion {
     /// The tip's motion at (q, qd), from `data` updated there (`RobotModel::update`).
     pub fn of(data: &RobotData, qd: &Vec7) -> Self {
-        let jacobian: Mat3x7 = data.jacobian.fixed_rows::<3>(0).into_owned();
-        Self { jacobian, velocity: jacobian * qd, bias_acceleration: data.jdot_qd.fixed_rows::<3>(0).into_owned() }
+        Self { linear: TipRows::of(data, qd, 0), angular: TipRows::of(data, qd, 3) }
     }
 }
 
@@ -235,7 +267,12 @@ impl JointSpeedGuard {
     /// `limit`: per-joint speed limit (rad/s, > 0); `tip_limit`: the tip's linear speed limit (m/s, > 0;
     /// infinity: none); `rate`: how fast a speed may close its gap to its limit (1/s).
     pub fn new(limit: Vec7, tip_limit: f64, rate: f64) -> Self {
-        Self { limit, rate, tip_limit, position: None, torque_rate: None }
+        Self { limit, rate, tip_limit, tip_rotation_limit: f64::INFINITY, position: None, torque_rate: None }
+    }
+
+    /// The same guard bounding the tip's angular speed too (rad/s, > 0; infinity: none).
+    pub fn with_tip_rotation_limit(self, tip_rotation_limit: f64) -> Self {
+        Self { tip_rotation_limit, ..self }
     }
 
     /// The same guard anticipating a torque rate limit: each joint's acceleration toward its speed limit is
@@ -304,13 +341,12 @@ impl JointSpeedGuard {
     /// once per tick, then applied to every torque the tick checks ([`JointSpeedGuard::apply`]).
     pub fn frame(&self, q: &Vec7, qd: &Vec7, mass: &Mat7, tip: &TipMotion) -> GuardFrame {
         let (lo, hi) = self.acceleration_bounds(q, qd, mass);
-        let speed = tip.velocity.norm();
-        let tip = (speed > TIP_SPEED_FLOOR && self.tip_limit.is_finite()).then(|| {
-            let dir = tip.velocity / speed;
-            let b = (self.rate * (self.tip_limit - speed)).max(0.0) - dir.dot(&tip.bias_acceleration);
-            (tip.jacobian.transpose() * dir, b)
-        });
-        GuardFrame { lo, hi, tip }
+        GuardFrame {
+            lo,
+            hi,
+            linear: tip.linear.speed_halfspace(self.tip_limit, self.rate),
+            angular: tip.angular.speed_halfspace(self.tip_rotation_limit, self.rate),
+        }
     }
 
     /// The correction of `tau` (gravity excluded, the estimated external torque included) at the state of
@@ -318,11 +354,12 @@ impl JointSpeedGuard {
     pub fn apply(&self, frame: &GuardFrame, tau: &Vec7, mass: &Mat7, mass_inv: &Mat7, coriolis_qd: &Vec7) -> Guarded {
         let a = mass_inv * (tau - coriolis_qd);
         let (lo, hi) = (&frame.lo, &frame.hi);
-        let projected = match &frame.tip {
-            Some((w, b)) => project_box_halfspace(&a, lo, hi, w, *b),
-            None => Projected { a: a.zip_zip_map(lo, hi, |x, l, h| x.clamp(l, h)), halfspace_binds: false },
+        let projected = match (&frame.linear, &frame.angular) {
+            (Some(first), Some(second)) => project_box_two_halfspaces(&a, lo, hi, first, second),
+            (Some((w, b)), None) | (None, Some((w, b))) => project_box_halfspace(&a, lo, hi, w, *b),
+            (None, None) => Projected { a: a.zip_zip_map(lo, hi, |x, l, h| x.clamp(l, h)), halfspace_binds: 0 },
         };
-        let mut guarded = u32::from(projected.halfspace_binds);
+        let mut guarded = projected.halfspace_binds;
         for i in 0..7 {
             if projected.a[i] != a[i] {
                 guarded += u32::from(projected.a[i] <= lo[i] || projected.a[i] >= hi[i]);
@@ -333,13 +370,13 @@ impl JointSpeedGuard {
     }
 }
 
-/// The result of [`project_box_halfspace`].
+/// The result of [`project_box_halfspace`] and [`project_box_two_halfspaces`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Projected {
     /// The nearest point.
     pub a: Vec7,
-    /// The half-space's bound was needed (the box's nearest point violated it).
-    pub halfspace_binds: bool,
+    /// How many of the half-spaces' bounds were needed (0: the box's nearest point satisfies them).
+    pub halfspace_binds: u32,
 }
 
 /// The point of {lo <= x <= hi, w.x <= b} nearest to `a` (Euclidean), lo <= hi. By the KKT conditions it is
@@ -352,7 +389,7 @@ pub fn project_box_halfspace(a: &Vec7, lo: &Vec7, hi: &Vec7, w: &Vec7, b: f64) -
     let at = |l: f64| (a - w * l).zip_zip_map(lo, hi, |x, lo, hi| x.clamp(lo, hi));
     let x0 = at(0.0);
     if w.dot(&x0) <= b {
-        return Projected { a: x0, halfspace_binds: false };
+        return Projected { a: x0, halfspace_binds: 0 };
     }
     // Breakpoints: where a_i - l w_i crosses hi_i or lo_i (l > 0 only for the bound it moves toward).
     let mut breaks = [f64::INFINITY; 14];
@@ -376,13 +413,96 @@ pub fn project_box_halfspace(a: &Vec7, lo: &Vec7, hi: &Vec7, w: &Vec7, b: f64) -
         if f1 <= b {
             // f is linear on [l0, l1]: interpolate its root.
             let l = if f0 > f1 { l0 + (l1 - l0) * (f0 - b) / (f0 - f1) } else { l1 };
-            return Projected { a: at(l), halfspace_binds: true };
+            return Projected { a: at(l), halfspace_binds: 1 };
         }
         (l0, f0) = (l1, f1);
     }
     // Past the last breakpoint f is constant: the half-space misses the box.
-    let corner = Vec7::from_fn(|i, _| if w[i] > 0.0 { lo[i] } else if w[i] < 0.0 { hi[i] } else { x0[i] });
-    Projected { a: corner, halfspace_binds: true }
+    let corner = Vec7::from_fn(|i, _| {
+        if w[i] > 0.0 {
+            lo[i]
+        } else if w[i] < 0.0 {
+            hi[i]
+        } else {
+            x0[i]
+        }
+    });
+    Projected { a: corner, halfspace_binds: 1 }
+}
+
+/// Most regula-falsi steps of [`project_box_two_halfspaces`]' outer search, and of its doublings to
+/// bracket the root: bounded cost per tick (each step is one [`project_box_halfspace`]).
+const OUTER_STEPS: usize = 60;
+
+/// The second half-space's relative excess accepted as its root (rounding).
+const ROOT_TOLERANCE: f64 = 1e-12;
+
+/// The point of {lo <= x <= hi, w1.x <= b1, w2.x <= b2} nearest to `a` (Euclidean), lo <= hi. With l2 the
+/// second bound's multiplier, x(l2) = [`project_box_halfspace`](a - l2 w2) onto the box and the first
+/// half-space, and g(l2) = w2.x(l2) is continuous and nonincreasing (a projection is monotone:
+/// (x(l) - x(l')).(l' - l) w2 >= 0), so the l2 >= 0 with g(l2) = b2 is bracketed by doubling and found by
+/// regula falsi (Illinois), at most [`OUTER_STEPS`] each; the point returned is the bracket's feasible end
+/// (or the other one where its excess is rounding), so w2.x <= b2 holds to rounding, and the projection is
+/// exact to the bracket's width (checked against Dykstra's algorithm in the tests). If the
+/// second half-space misses the box and the first, the last point tried (the least w2.x found) is returned.
+/// Allocates nothing.
+pub fn project_box_two_halfspaces(a: &Vec7, lo: &Vec7, hi: &Vec7, first: &(Vec7, f64), second: &(Vec7, f64)) -> Projected {
+    let ((w1, b1), (w2, b2)) = (first, *second);
+    let inner = |l2: f64| project_box_halfspace(&(a - w2 * l2), lo, hi, w1, *b1);
+    let excess = |p: &Projected| w2.dot(&p.a) - b2;
+    let p0 = inner(0.0);
+    let g0 = excess(&p0);
+    if g0 <= 0.0 {
+        return p0;
+    }
+    let binds = |p: Projected| Projected { halfspace_binds: p.halfspace_binds + 1, ..p };
+    // Bracket: g(0) > 0; double l2 from the step that would meet the bound if x moved freely along w2.
+    let (mut l_lo, mut g_lo) = (0.0, g0);
+    let mut l_hi = g0 / w2.norm_squared().max(f64::MIN_POSITIVE);
+    let mut p_hi = inner(l_hi);
+    let mut g_hi = excess(&p_hi);
+    let mut doublings = 0;
+    while g_hi > 0.0 {
+        if doublings == OUTER_STEPS || !l_hi.is_finite() {
+            return binds(p_hi);
+        }
+        (l_lo, g_lo) = (l_hi, g_hi);
+        l_hi *= 2.0;
+        p_hi = inner(l_hi);
+        g_hi = excess(&p_hi);
+        doublings += 1;
+    }
+    // Regula falsi on g(l2) - b2 between l_lo (> 0) and l_hi (<= 0), halving a stale end's weight
+    // (Illinois); f_lo, f_hi are the weights, g_lo, g_hi the true values.
+    let mut p_lo = inner(l_lo);
+    let (mut f_lo, mut f_hi) = (g_lo, g_hi);
+    let mut stale = 0i8;
+    for _ in 0..OUTER_STEPS {
+        let l = l_hi - f_hi * (l_hi - l_lo) / (f_hi - f_lo);
+        if g_hi == 0.0 || !(l > l_lo && l < l_hi) {
+            break; // converged to rounding
+        }
+        let p = inner(l);
+        let g = excess(&p);
+        if g <= 0.0 {
+            (l_hi, g_hi, f_hi, p_hi) = (l, g, g, p);
+            if stale == 1 {
+                f_lo *= 0.5;
+            }
+            stale = 1;
+        } else {
+            (l_lo, g_lo, f_lo, p_lo) = (l, g, g, p);
+            if stale == -1 {
+                f_hi *= 0.5;
+            }
+            stale = -1;
+        }
+    }
+    // The infeasible end may be the root to rounding (its excess a few ulps of b2).
+    if g_lo <= ROOT_TOLERANCE * (1.0 + b2.abs()) && g_lo < -g_hi {
+        return binds(p_lo);
+    }
+    binds(p_hi)
 }
 
 #[cfg(test)]
@@ -447,7 +567,13 @@ mod tests {
 
     /// A random state of the Panda with joint speeds up to `speed` x `limit` (uniform per joint), the model
     /// updated there: (q, qd, M^-1, C qd, the tip's motion).
-    fn random_state(model: &nscbf_model::RobotModel, data: &mut nscbf_model::RobotData, limit: &Vec7, speed: f64, rng: &mut StdRng) -> (Vec7, Vec7, Mat7, Vec7, TipMotion) {
+    fn random_state(
+        model: &nscbf_model::RobotModel,
+        data: &mut nscbf_model::RobotData,
+        limit: &Vec7,
+        speed: f64,
+        rng: &mut StdRng,
+    ) -> (Vec7, Vec7, Mat7, Vec7, TipMotion) {
         let q = crate::controller::test_support::random_q(model, rng);
         let qd = Vec7::from_fn(|i, _| rng.random_range(-speed..speed) * limit[i]);
         model.update(data, &q, &qd);
@@ -605,8 +731,8 @@ mod tests {
             // torques asking for accelerations of up to 30 rad/s^2, against bounds of ~4 .. 90 rad/s^2
             let tau = data.mass * Vec7::from_fn(|_, _| rng.random_range(-30.0..30.0)) + c_qd;
             let g = guard.apply(&guard.frame(&q, &qd, &data.mass, &tip), &tau, &data.mass, &m_inv, &c_qd);
-            let v = tip.velocity.norm();
-            let a_tip = |tau: &Vec7| tip.velocity.dot(&(tip.jacobian * (m_inv * (tau - c_qd)) + tip.bias_acceleration)) / v;
+            let v = tip.linear.velocity.norm();
+            let a_tip = |tau: &Vec7| tip.linear.velocity.dot(&(tip.linear.jacobian * (m_inv * (tau - c_qd)) + tip.linear.bias_acceleration)) / v;
             if a_tip(&(tau + g.correction)) <= rate * (0.95 * 1.7 - v) {
                 assert_eq!(with_tip.apply(&with_tip.frame(&q, &qd, &data.mass, &tip), &tau, &data.mass, &m_inv, &c_qd), g);
             }
@@ -648,6 +774,77 @@ mod tests {
         (a, lo, hi, w, b)
     }
 
+    /// Dykstra's alternating projections onto the box and each half-space (each a closed-form projection):
+    /// an algorithm independent of the breakpoint walk and the multiplier search, converging to the
+    /// projection onto their intersection when it is not empty.
+    fn dykstra(a: &Vec7, lo: &Vec7, hi: &Vec7, halfspaces: &[(Vec7, f64)], sweeps: usize) -> Vec7 {
+        let mut x = *a;
+        let mut corrections = vec![Vec7::zeros(); 1 + halfspaces.len()];
+        for _ in 0..sweeps {
+            for (k, c) in corrections.iter_mut().enumerate() {
+                let y = x + *c;
+                let p = if k == 0 {
+                    y.zip_zip_map(lo, hi, |v, l, h| v.clamp(l, h))
+                } else {
+                    let (w, b) = &halfspaces[k - 1];
+                    y - w * ((w.dot(&y) - b).max(0.0) / w.norm_squared())
+                };
+                *c = y - p;
+                x = p;
+            }
+        }
+        x
+    }
+
+    #[test]
+    fn box_two_halfspaces_projection_matches_dykstra() {
+        // Against Dykstra's algorithm where the three sets meet (a box corner-to-corner, two half-spaces that
+        // both cut it); where the second half-space is slack it is the one-half-space projection exactly.
+        let mut rng = StdRng::seed_from_u64(9);
+        let (mut both, mut slack, mut tried) = (0, 0, 0);
+        while both < 300 {
+            tried += 1;
+            let (a, lo, hi, w1, b1) = random_instance(&mut rng);
+            let w2 = Vec7::from_fn(|_, _| if rng.random_range(0.0..1.0) < 0.2 { 0.0 } else { rng.random_range(-1.0..1.0) });
+            // both half-spaces contain the box's centre with room, so the intersection has an interior
+            let centre = (lo + hi) * 0.5;
+            let (b1, b2) = (b1.max(w1.dot(&centre) + 0.5), w2.dot(&centre) + rng.random_range(0.5..3.0));
+            let p = project_box_two_halfspaces(&a, &lo, &hi, &(w1, b1), &(w2, b2));
+            let x = p.a;
+            assert!((0..7).all(|i| x[i] >= lo[i] && x[i] <= hi[i]), "{x} outside the box");
+            assert!(
+                w1.dot(&x) <= b1 + 1e-9 && w2.dot(&x) <= b2 + 1e-12 * (1.0 + b2.abs()),
+                "a half-space violated: {} > {b1} or {} > {b2}",
+                w1.dot(&x),
+                w2.dot(&x)
+            );
+            let one = project_box_halfspace(&a, &lo, &hi, &w1, b1);
+            if w2.dot(&one.a) <= b2 {
+                slack += 1;
+                assert_eq!(p, one);
+                continue;
+            }
+            both += 1;
+            // the second bound binds, the first where it is tight at the solution
+            let first_tight = (w1.dot(&x) - b1).abs() <= 1e-9 * (1.0 + b1.abs());
+            assert_eq!(p.halfspace_binds, 1 + u32::from(first_tight), "w1.x - b1 = {}", w1.dot(&x) - b1);
+            let reference = dykstra(&a, &lo, &hi, &[(w1, b1), (w2, b2)], 20_000);
+            assert!(
+                (x - reference).amax() < 1e-6 * (1.0 + a.amax()),
+                "{:?} against Dykstra {:?}: distances {} {}, ref w1 {} <= {b1}, w2 {} <= {b2}; x w1 {} w2 {}",
+                x.as_slice(),
+                reference.as_slice(),
+                (x - a).norm(),
+                (reference - a).norm(),
+                w1.dot(&reference),
+                w2.dot(&reference),
+                w1.dot(&x),
+                w2.dot(&x)
+            );
+        }
+        assert!(slack > 50 && tried < 10 * both, "{slack} slack, {both} binding of {tried}");
+    }
+
     #[test]
     fn box_halfspace_projection_is_the_nearest_feasible_point() {
         // The projection x of a onto a convex set C is characterised by (a - x).(y - x) <= 0 for every y in C.
@@ -665,17 +862,17 @@ mod tests {
             let min_wx: f64 = (0..7).map(|i| (w[i] * lo[i]).min(w[i] * hi[i])).sum();
             if min_wx > b {
                 misses += 1;
-                assert!(p.halfspace_binds && (w.dot(&x) - min_wx).abs() <= tol, "not the box's least w.x");
+                assert!(p.halfspace_binds == 1 && (w.dot(&x) - min_wx).abs() <= tol, "not the box's least w.x");
                 continue;
             }
             assert!(w.dot(&x) <= b + tol, "w.x = {} > b = {b}", w.dot(&x));
             let clamped = a.zip_zip_map(&lo, &hi, |v, l, h| v.clamp(l, h));
             if w.dot(&clamped) <= b {
                 free += 1;
-                assert!(!p.halfspace_binds && x == clamped);
+                assert!(p.halfspace_binds == 0 && x == clamped);
             } else {
                 binds += 1;
-                assert!(p.halfspace_binds && (w.dot(&x) - b).abs() <= tol, "the bound binds but w.x - b = {}", w.dot(&x) - b);
+                assert!(p.halfspace_binds == 1 && (w.dot(&x) - b).abs() <= tol, "the bound binds but w.x - b = {}", w.dot(&x) - b);
             }
             let mut feasible = Vec::new();
             for mask in 0..128u32 {
@@ -698,6 +895,65 @@ mod tests {
     }
 
     #[test]
+    fn speed_guard_bounds_the_tip_rotation_rate_with_the_linear_one() {
+        // Both tip bounds on, at states turning the tip near 2.5 rad/s: d|w|/dt and d|v|/dt by finite
+        // differences of the tip twist along the corrected acceleration (independent of the Jdot qd terms
+        // the guard uses) within their bounds wherever the guard found a point meeting them, every joint in
+        // its box, and both half-spaces binding together in a good share of the states.
+        use crate::controller::test_support::panda;
+        use nscbf_model::RobotData;
+        let model = panda();
+        let mut data = RobotData::new(&model);
+        let (limit, rate, v_lim, w_lim) = (model.qd_max() * 0.95, 20.0, 0.95 * 1.7, 0.95 * 2.5);
+        let guard = JointSpeedGuard::new(limit, v_lim, rate).with_tip_rotation_limit(w_lim);
+        let mut rng = StdRng::seed_from_u64(23);
+        let mut scratch = RobotData::new(&model);
+        let (mut tried, mut rotation_bound, mut both_bound, mut met) = (0, 0, 0, 0);
+        for _ in 0..200_000 {
+            let (q, qd, m_inv, c_qd, tip) = random_state(&model, &mut data, &limit, 0.9, &mut rng);
+            let (v, w) = (tip.linear.velocity.norm(), tip.angular.velocity.norm());
+            if !(2.0..3.0).contains(&w) {
+                continue;
+            }
+            tried += 1;
+            let tau = data.mass * Vec7::from_fn(|_, _| rng.random_range(-30.0..30.0)) + c_qd;
+            let frame = guard.frame(&q, &qd, &data.mass, &tip);
+            let g = guard.apply(&frame, &tau, &data.mass, &m_inv, &c_qd);
+            let a_new = m_inv * (tau + g.correction - c_qd);
+            let scale = |x: f64| 1e-9 * (1.0 + x.abs());
+            assert!((0..7).all(|i| a_new[i] >= frame.lo[i] - scale(a_new[i]) && a_new[i] <= frame.hi[i] + scale(a_new[i])));
+            // the rotational bound acts (|w| above half its limit), the linear one where |v| is
+            let (ww, bw) = frame.angular.unwrap();
+            let linear_excess = |a: &Vec7| frame.linear.map_or(f64::NEG_INFINITY, |(wv, bv)| wv.dot(a) - bv);
+            let a0 = m_inv * (tau - c_qd);
+            rotation_bound += usize::from(ww.dot(&a0) > bw);
+            both_bound += usize::from(ww.dot(&a0) > bw && linear_excess(&a0) > 0.0);
+            if ww.dot(&a_new) > bw + 1e-9 * (1.0 + bw.abs()) || linear_excess(&a_new) > 1e-9 * (1.0 + bw.abs()) {
+                continue; // the half-spaces miss the box: no command meets them
+            }
+            met += 1;
+            let h = 1e-7;
+            let mut twist_at = |q: &Vec7, qd: &Vec7| {
+                model.update_kinematics(&mut scratch, q);
+                let t = scratch.jacobian * qd;
+                (t.fixed_rows::<3>(0).norm(), t.fixed_rows::<3>(3).norm())
+            };
+            let (v1, w1) = twist_at(&(q + qd * h), &(qd + a_new * h));
+            let (v0, w0) = twist_at(&(q - qd * h), &(qd - a_new * h));
+            let (dv, dw) = ((v1 - v0) / (2.0 * h), (w1 - w0) / (2.0 * h));
+            let (bound_v, bound_w) = ((rate * (v_lim - v)).max(0.0), (rate * (w_lim - w)).max(0.0));
+            assert!(dw <= bound_w + 1e-4 * (1.0 + dw.abs()), "d|w|/dt = {dw} > {bound_w} at |w| = {w}");
+            if frame.linear.is_some() {
+                assert!(dv <= bound_v + 1e-4 * (1.0 + dv.abs()), "d|v|/dt = {dv} > {bound_v} at |v| = {v}");
+            }
+        }
+        assert!(
+            tried > 1000 && rotation_bound > 300 && both_bound > 30 && met > tried / 2,
+            "{tried} tried, {rotation_bound} needed the rotational bound, {both_bound} both, {met} met"
+        );
+    }
+
+    #[test]
     fn speed_guard_bounds_the_tip_speed_rate() {
         use crate::controller::test_support::panda;
         use nscbf_model::RobotData;
@@ -709,7 +965,7 @@ mod tests {
         let (mut tip_bound, mut tried) = (0, 0);
         for _ in 0..100_000 {
             let (q, qd, m_inv, c_qd, tip) = random_state(&model, &mut data, &limit, 0.9, &mut rng);
-            let v = tip.velocity.norm();
+            let v = tip.linear.velocity.norm();
             if !(1.2..2.0).contains(&v) {
                 continue; // tip speeds around the limit only
             }
@@ -733,19 +989,19 @@ mod tests {
             });
             assert!(joints_ok, "a joint left its bound: {a_new}");
             let a0 = m_inv * (tau - c_qd);
-            let dv0 = tip.velocity.dot(&(tip.jacobian * a0 + tip.bias_acceleration)) / v;
+            let dv0 = tip.linear.velocity.dot(&(tip.linear.jacobian * a0 + tip.linear.bias_acceleration)) / v;
             if dv0 > bound + 1e-9 {
                 tip_bound += 1;
             }
             let min_wx: f64 = {
-                let w = tip.jacobian.transpose() * (tip.velocity / v);
+                let w = tip.linear.jacobian.transpose() * (tip.linear.velocity / v);
                 (0..7)
                     .map(|i| {
                         let (lo, hi) = ((-rate * (limit[i] + qd[i])).min(0.0), (rate * (limit[i] - qd[i])).max(0.0));
                         (w[i] * lo).min(w[i] * hi)
                     })
                     .sum::<f64>()
-                    + tip.velocity.dot(&tip.bias_acceleration) / v
+                    + tip.linear.velocity.dot(&tip.linear.bias_acceleration) / v
             };
             if min_wx <= bound {
                 assert!(dv <= bound + 1e-4 * (1.0 + dv.abs()), "d|v|/dt = {dv} > {bound} at |v| = {v}");

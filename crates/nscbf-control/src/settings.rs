@@ -94,6 +94,7 @@ pub struct ControllerSettings {
     speed_guard_fraction: f64,
     speed_guard_rate: f64,
     tip_speed_max: f64,
+    tip_angular_speed_max: f64,
     joint_limit_margin: f64,
     joint_limit_deceleration: f64,
     safety: SafetySettings,
@@ -146,6 +147,7 @@ impl Default for ControllerSettings {
             speed_guard_fraction: 0.95,
             speed_guard_rate: 20.0,
             tip_speed_max: 1.7,
+            tip_angular_speed_max: 2.5,
             joint_limit_margin: 0.03,
             joint_limit_deceleration: 5.0,
             safety: SafetySettings::default(),
@@ -236,6 +238,7 @@ impl ControllerSettings {
         }
         positive("speed_guard_rate", self.speed_guard_rate)?;
         positive("tip_speed_max", self.tip_speed_max)?;
+        positive("tip_angular_speed_max", self.tip_angular_speed_max)?;
         let m = self.joint_limit_margin;
         if !(m.is_finite() && (0.0..=0.5).contains(&m)) {
             return Err(SettingsError::new("joint_limit_margin", format!("must be in [0, 0.5] rad, got {m:?}")));
@@ -318,6 +321,10 @@ impl ControllerSettings {
     /// The tip's linear speed limit (m/s); the guard holds the tip below `speed_guard_fraction` of it.
     pub fn tip_speed_max(&self) -> f64 {
         self.tip_speed_max
+    }
+    /// The tip's angular speed limit (rad/s); the guard holds the tip below `speed_guard_fraction` of it.
+    pub fn tip_angular_speed_max(&self) -> f64 {
+        self.tip_angular_speed_max
     }
     /// How far inside each joint's position limits the guard stops it (rad).
     pub fn joint_limit_margin(&self) -> f64 {
@@ -460,9 +467,17 @@ impl ControllerSettingsBuilder {
     /// Default 1.7 m/s, the Panda's translational Cartesian speed limit (docs/panda.md): with the guard on,
     /// the tip's predicted d|v|/dt is bounded like each joint's, so that no law drives the tip past
     /// `speed_guard_fraction` of it (a stiff task toward a far reference would, with every joint within its
-    /// own limit). The Panda's rotational limit (2.5 rad/s) is not guarded.
+    /// own limit). The rotational limit is `tip_angular_speed_max`.
     pub fn tip_speed_max(mut self, v: f64) -> Self {
         self.inner.tip_speed_max = v;
+        self
+    }
+    /// Default 2.5 rad/s, the Panda's rotational Cartesian speed limit (docs/panda.md): with the guard on,
+    /// the tip's predicted d|w|/dt is bounded like its linear speed's, so that no law turns the tip faster
+    /// than `speed_guard_fraction` of it (a reference turning the hand 1.5 rad within 0.2 s turned it at
+    /// 3.07 rad/s with every joint within its own limit).
+    pub fn tip_angular_speed_max(mut self, w: f64) -> Self {
+        self.inner.tip_angular_speed_max = w;
         self
     }
     /// Default 0.03 rad: with the guard on, every joint is stopped this far inside its position limits
@@ -569,6 +584,7 @@ mod tests {
         assert_eq!(err(r#"{"speed_guard_fraction": 0}"#).key, "speed_guard_fraction");
         assert_eq!(err(r#"{"speed_guard_rate": -1}"#).key, "speed_guard_rate");
         assert_eq!(err(r#"{"tip_speed_max": 0}"#).key, "tip_speed_max");
+        assert_eq!(err(r#"{"tip_angular_speed_max": -2.5}"#).key, "tip_angular_speed_max");
         assert_eq!(err(r#"{"joint_limit_margin": -0.1}"#).key, "joint_limit_margin");
         assert_eq!(err(r#"{"joint_limit_deceleration": 0}"#).key, "joint_limit_deceleration");
         assert_eq!(err(r#"{"safety": {"fallback_min_gain": 1.5}}"#).key, "safety.fallback_min_gain");
