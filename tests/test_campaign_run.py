@@ -212,12 +212,18 @@ def test_paired_counts_and_rates() -> None:
             row(1, "no_qp", 0.5, 0.30), row(1, "ns_qp", 0.3, 0.295),                  # worse on both
             row(2, "no_qp", 0.5, 0.30), row(2, "ns_qp", 0.505, 0.3, k_n_final_ratio=0.5),  # same, unrestored
             row(3, "no_qp", -0.1, 0.2), row(3, "ns_qp", -0.3, 0.25, contacts=3),      # h worse, D better
-            row(4, "no_qp", 0.1, 0.2, error="boom"), row(4, "ns_qp", 0.1, 0.2)]       # no pair
+            row(4, "no_qp", 0.1, 0.2, error="boom"), row(4, "ns_qp", 0.1, 0.2),       # no pair
+            # recovery: released 3 s before the end and restored 2.5 s later (late); released 1 s before
+            # the end and never restored (not counted: no time to); released early and restored in 1 s
+            row(5, "ns_qp", 0.5, 0.3, duration_s=10.0, stiffness_release_t=7.0, stiffness_restore_s=2.5),
+            row(6, "ns_qp", 0.5, 0.3, duration_s=10.0, stiffness_release_t=9.0, stiffness_restore_s=None),
+            row(7, "ns_qp", 0.5, 0.3, duration_s=10.0, stiffness_release_t=2.0, stiffness_restore_s=1.0)]
     pc = stats.paired_counts(rows)
     assert pc["n"] == 4 and pc["worse_both"] == 1
     assert pc["h_min"] == {"better": 1, "worse": 2, "same": 1, "p": stats.sign_test(1, 2)}
     assert (pc["d_min_m"]["better"], pc["d_min_m"]["worse"], pc["d_min_m"]["same"]) == (2, 1, 1)
     r = stats.rates(rows, "ns_qp")
-    assert r["h_min_negative"] == (1, 5) and r["contact"] == (1, 5) and r["stiffness_unrestored"] == (1, 5)
+    assert r["h_min_negative"] == (1, 8) and r["contact"] == (1, 8) and r["stiffness_unrestored"] == (1, 8)
+    assert r["stiffness_restore_late"] == (1, 8)
     assert r["worse_than_no_qp"] == (1, 4)
     assert stats.rates(rows, "no_qp")["failed"] == (1, 5)

@@ -15,6 +15,20 @@ H_TIE, D_TIE = 0.01, 0.002
 RESTORED_RATIO = 0.99
 
 
+#: Issue 8's recovery time: k and d back to nominal within this long (s) once no barrier row demands.
+RESTORE_WITHIN_S = 2.0
+
+
+def restored_late(m: Mapping[str, Any]) -> bool:
+    """The last demanding row ended at least RESTORE_WITHIN_S before the end, and k and d were not back
+    within RESTORE_WITHIN_S of it (rows of campaigns run before the metrics count as in time)."""
+    release, duration = m.get("stiffness_release_t"), m.get("duration_s")
+    if release is None or duration is None or release > duration - RESTORE_WITHIN_S:
+        return False
+    restore = m.get("stiffness_restore_s", 0.0)
+    return restore is None or restore > RESTORE_WITHIN_S
+
+
 def _unrestored(m: Mapping[str, Any]) -> bool:
     if "stiffness_restored_t" in m and m.get("stiffness_restored_t", "absent") != "absent":
         return m["stiffness_restored_t"] is None
@@ -46,6 +60,9 @@ RATES: dict[str, tuple[str, Callable[[Mapping[str, Any]], bool]]] = {
     "joint_position_violation": ("a joint beyond its position limit (in MuJoCo's stop)",
                                  lambda m: (m.get("q_limit_violation_ticks") or 0) > 0),
     "stiffness_unrestored": (f"k_n + dk_n < {RESTORED_RATIO} k_n at the end", _unrestored),
+    # the end state counts episodes whose head is still near at the end too; this one only recoveries
+    "stiffness_restore_late": (f"k and d not back within {RESTORE_WITHIN_S:g} s of the last demanding row, "
+                               f"where that row ended at least {RESTORE_WITHIN_S:g} s before the end", restored_late),
     "qp_infeasible": ("at least one infeasible QP tick", lambda m: m["qp_infeasible_ticks"] > 0),
 }
 #: rates of the paired comparison (ns_qp rows only), and `failed`.
