@@ -32,6 +32,8 @@ def test_criteria_count_pairs_contacts_and_restoration(tmp_path: Path) -> None:
     c = criteria(tmp_path)
     assert c["episodes (pairs ns_qp, no_qp)"] == "5"
     assert c["ns_qp worse than no_qp (h_min by > 0.01 and D_min by > 2 mm)"].startswith("1 / 5")
+    assert c["ns_qp worse than no_qp, episodes without contact"].startswith("1 / 4")
+    assert c["  of which h_min >= 0 in both runs"] == "1"  # 0.05 against 0.1
     assert c["ns_qp: joint speed > qd_max"].startswith("1 / 5")
     assert c["ns_qp: joint speed > qd_max, episodes without contact"].startswith("0 / 4")
     assert c["no_qp: joint speed > qd_max, episodes without contact"].startswith("0 / 4")

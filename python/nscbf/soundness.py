@@ -91,9 +91,15 @@ def criteria(folder: Path) -> dict[str, str]:
             out[f"{v}: a joint beyond its position limit"] = _pct(len(beyond), n)
             out[f"{v}: a joint beyond its position limit, episodes without contact"] = _pct(
                 sum(id(x) in beyond for x in free), len(free))
-    worse = sum(_num(a, "h_min") < _num(b, "h_min") - 0.01 and _num(a, "d_min_m") < _num(b, "d_min_m") - 0.002
-                for a, b in p)
-    out["ns_qp worse than no_qp (h_min by > 0.01 and D_min by > 2 mm)"] = _pct(worse, n)
+    worse = [(a, b) for a, b in p
+             if _num(a, "h_min") < _num(b, "h_min") - 0.01 and _num(a, "d_min_m") < _num(b, "d_min_m") - 0.002]
+    out["ns_qp worse than no_qp (h_min by > 0.01 and D_min by > 2 mm)"] = _pct(len(worse), n)
+    # without contact in either run; and of those, how many keep h_min >= 0 in both (never inside the
+    # protective distance at the braking limit: worse by the criterion, safe in both)
+    worse_free = [(a, b) for a, b in worse if not a.get("contacts") and not b.get("contacts")]
+    both_free = sum(not a.get("contacts") and not b.get("contacts") for a, b in p)
+    out["ns_qp worse than no_qp, episodes without contact"] = _pct(len(worse_free), both_free)
+    out["  of which h_min >= 0 in both runs"] = str(sum(_num(a, "h_min") >= 0 and _num(b, "h_min") >= 0 for a, b in worse_free))
     out["ns_qp h_min < no_qp h_min - 0.01"] = _pct(sum(_num(a, "h_min") < _num(b, "h_min") - 0.01 for a, b in p), n)
     out["ns_qp h_min > no_qp h_min + 0.01"] = _pct(sum(_num(a, "h_min") > _num(b, "h_min") + 0.01 for a, b in p), n)
 
