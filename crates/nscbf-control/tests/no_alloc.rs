@@ -130,14 +130,16 @@ fn step_allocates_nothing_of_its_own() {
     assert_eq!(solved, 0);
     assert_eq!(allocations, 0, "{allocations} heap allocations in 1000 ticks without a solve");
 
-    // A reference 0.46 m away (the head still far, though the fast arm makes its rows demand now and then):
-    // the speed guard's joint, tip and position bounds bind (the tip's projection walks its breakpoints),
-    // and nothing is allocated beyond Clarabel's own per solve.
+    // A reference 0.46 m away and the hand turned 1.2 rad (the head still far, though the fast arm makes its
+    // rows demand now and then): the speed guard's joint, tip speed, tip rotation and position bounds bind
+    // (the tip's projections walk their breakpoints and search the second multiplier), and nothing is
+    // allocated beyond Clarabel's own per solve.
     let mut far = TaskReference::fixed(&lp.data.tip_pose);
     lp.controller = Controller::new(lp.model.clone(), ControllerSettings::default(), 1e-3).expect("valid controller");
     (lp.q, lp.qd) = (q, Vec7::zeros());
     lp.model.update_kinematics(&mut lp.data, &q);
     far.position = lp.data.tip_pose.translation.vector + Vector3::new(0.1, 0.4, -0.2);
+    far.orientation *= nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 1.2);
     lp.reference = far;
     lp.controller.reset(&q).expect("reset at a regular configuration");
     lp.run(50);
