@@ -444,8 +444,9 @@ const ROOT_TOLERANCE: f64 = 1e-12;
 /// regula falsi (Illinois), at most [`OUTER_STEPS`] each; the point returned is the bracket's feasible end
 /// (or the other one where its excess is rounding), so w2.x <= b2 holds to rounding, and the projection is
 /// exact to the bracket's width (checked against Dykstra's algorithm in the tests). If the
-/// second half-space misses the box and the first, the last point tried (the least w2.x found) is returned.
-/// Allocates nothing.
+/// second half-space misses the box and the first, x(l2) at l2 |w2| a million times the box's and a's size
+/// is returned: the least w2.x over them, to rounding (doubling on to infinity would lose the first bound
+/// to the shifted point's magnitude). Allocates nothing.
 pub fn project_box_two_halfspaces(a: &Vec7, lo: &Vec7, hi: &Vec7, first: &(Vec7, f64), second: &(Vec7, f64)) -> Projected {
     let ((w1, b1), (w2, b2)) = (first, *second);
     let inner = |l2: f64| project_box_halfspace(&(a - w2 * l2), lo, hi, w1, *b1);
@@ -461,9 +462,13 @@ pub fn project_box_two_halfspaces(a: &Vec7, lo: &Vec7, hi: &Vec7, first: &(Vec7,
     let mut l_hi = g0 / w2.norm_squared().max(f64::MIN_POSITIVE);
     let mut p_hi = inner(l_hi);
     let mut g_hi = excess(&p_hi);
+    // Past this l2 |w2| the shifted point a - l2 w2 is a million times the box and a away: x(l2) is the
+    // least w2.x over the box and the first half-space to rounding, and doubling on would lose precision.
+    let scale = 1.0 + a.amax().max(lo.amax()).max(hi.amax());
+    let l_far = 1e6 * scale / w2.amax().max(f64::MIN_POSITIVE);
     let mut doublings = 0;
     while g_hi > 0.0 {
-        if doublings == OUTER_STEPS || !l_hi.is_finite() {
+        if doublings == OUTER_STEPS || l_hi > l_far {
             return binds(p_hi);
         }
         (l_lo, g_lo) = (l_hi, g_hi);
@@ -843,6 +848,46 @@ mod tests {
             );
         }
         assert!(slack > 50 && tried < 10 * both, "{slack} slack, {both} binding of {tried}");
+    }
+
+    #[test]
+    fn box_two_halfspaces_projection_where_the_second_misses_keeps_the_first() {
+        // b2 below the least w2.x over the box and the first half-space (found by enumerating that
+        // polytope's vertices: the box's vertices inside w1.x <= b1 and the edges' crossings of w1.x = b1):
+        // the point returned is in the box, meets the first bound, and reaches that least w2.x.
+        let mut rng = StdRng::seed_from_u64(17);
+        for _ in 0..200 {
+            let (a, lo, hi, w1, b1) = random_instance(&mut rng);
+            let w2 = Vec7::from_fn(|_, _| rng.random_range(-1.0..1.0));
+            let centre = (lo + hi) * 0.5;
+            let b1 = b1.max(w1.dot(&centre) + 0.5);
+            let vertex = |bits: u32| Vec7::from_fn(|i, _| if bits >> i & 1 == 1 { hi[i] } else { lo[i] });
+            let mut least = f64::INFINITY;
+            for bits in 0..128u32 {
+                let v = vertex(bits);
+                if w1.dot(&v) <= b1 {
+                    least = least.min(w2.dot(&v));
+                }
+                for i in 0..7 {
+                    // the edge from v along joint i (lo_i to hi_i) where it crosses w1.x = b1
+                    if bits >> i & 1 == 0 && w1[i] != 0.0 {
+                        let t = (b1 - w1.dot(&v)) / (w1[i] * (hi[i] - lo[i]));
+                        if (0.0..=1.0).contains(&t) {
+                            let mut x = v;
+                            x[i] += t * (hi[i] - lo[i]);
+                            least = least.min(w2.dot(&x));
+                        }
+                    }
+                }
+            }
+            let b2 = least - 1.0;
+            let p = project_box_two_halfspaces(&a, &lo, &hi, &(w1, b1), &(w2, b2));
+            let x = p.a;
+            assert!((0..7).all(|i| x[i] >= lo[i] && x[i] <= hi[i]), "{x} outside the box");
+            assert!(w1.dot(&x) <= b1 + 1e-9, "the first bound lost: {} > {b1}", w1.dot(&x));
+            assert!(p.halfspace_binds >= 1);
+            assert!((w2.dot(&x) - least).abs() <= 1e-6 * (1.0 + least.abs()), "w2.x = {} against the least {least}", w2.dot(&x));
+        }
     }
 
     #[test]
