@@ -38,7 +38,7 @@ import dataclasses
 
 import pyarrow.parquet as pq
 
-from nscbf.campaign.stats import RESTORE_WITHIN_S, restored_late
+from nscbf.campaign.stats import released_early, restored_late
 
 RESTORED_TOL = 0.01
 
@@ -109,8 +109,7 @@ def criteria(folder: Path) -> dict[str, str]:
     out["ns_qp: k, d restored at the end"] = _pct(sum(restored(a) for a, _ in p), n)
     if p and "stiffness_restore_s" in p[0][0]:
         # the head left (no row demanded anything) at least 2 s before the end
-        released = [a for a, _ in p if _num(a, "stiffness_release_t") is not None
-                    and _num(a, "stiffness_release_t") <= (_num(a, "duration_s") or math.inf) - RESTORE_WITHIN_S]
+        released = [a for a, _ in p if released_early(a)]
         ok = sum(not restored_late(a) for a in released)
         out["ns_qp: restored within 2 s, episodes where no row demands during the last 2 s"] = _pct(ok, len(released))
     dev = [(_num(a, "main_task_deviation_m"), _num(a, "main_task_deviation_rad"), a) for a, _ in p]

@@ -418,15 +418,7 @@ pub fn project_box_halfspace(a: &Vec7, lo: &Vec7, hi: &Vec7, w: &Vec7, b: f64) -
         (l0, f0) = (l1, f1);
     }
     // Past the last breakpoint f is constant: the half-space misses the box.
-    let corner = Vec7::from_fn(|i, _| {
-        if w[i] > 0.0 {
-            lo[i]
-        } else if w[i] < 0.0 {
-            hi[i]
-        } else {
-            x0[i]
-        }
-    });
+    let corner = Vec7::from_fn(|i, _| if w[i] > 0.0 { lo[i] } else if w[i] < 0.0 { hi[i] } else { x0[i] });
     Projected { a: corner, halfspace_binds: 1 }
 }
 
@@ -458,7 +450,7 @@ pub fn project_box_two_halfspaces(a: &Vec7, lo: &Vec7, hi: &Vec7, first: &(Vec7,
     }
     let binds = |p: Projected| Projected { halfspace_binds: p.halfspace_binds + 1, ..p };
     // Bracket: g(0) > 0; double l2 from the step that would meet the bound if x moved freely along w2.
-    let (mut l_lo, mut g_lo) = (0.0, g0);
+    let (mut l_lo, mut g_lo, mut p_lo) = (0.0, g0, p0);
     let mut l_hi = g0 / w2.norm_squared().max(f64::MIN_POSITIVE);
     let mut p_hi = inner(l_hi);
     let mut g_hi = excess(&p_hi);
@@ -471,7 +463,7 @@ pub fn project_box_two_halfspaces(a: &Vec7, lo: &Vec7, hi: &Vec7, first: &(Vec7,
         if doublings == OUTER_STEPS || l_hi > l_far {
             return binds(p_hi);
         }
-        (l_lo, g_lo) = (l_hi, g_hi);
+        (l_lo, g_lo, p_lo) = (l_hi, g_hi, p_hi);
         l_hi *= 2.0;
         p_hi = inner(l_hi);
         g_hi = excess(&p_hi);
@@ -479,7 +471,6 @@ pub fn project_box_two_halfspaces(a: &Vec7, lo: &Vec7, hi: &Vec7, first: &(Vec7,
     }
     // Regula falsi on g(l2) - b2 between l_lo (> 0) and l_hi (<= 0), halving a stale end's weight
     // (Illinois); f_lo, f_hi are the weights, g_lo, g_hi the true values.
-    let mut p_lo = inner(l_lo);
     let (mut f_lo, mut f_hi) = (g_lo, g_hi);
     let mut stale = 0i8;
     for _ in 0..OUTER_STEPS {
@@ -572,13 +563,7 @@ mod tests {
 
     /// A random state of the Panda with joint speeds up to `speed` x `limit` (uniform per joint), the model
     /// updated there: (q, qd, M^-1, C qd, the tip's motion).
-    fn random_state(
-        model: &nscbf_model::RobotModel,
-        data: &mut nscbf_model::RobotData,
-        limit: &Vec7,
-        speed: f64,
-        rng: &mut StdRng,
-    ) -> (Vec7, Vec7, Mat7, Vec7, TipMotion) {
+    fn random_state(model: &nscbf_model::RobotModel, data: &mut nscbf_model::RobotData, limit: &Vec7, speed: f64, rng: &mut StdRng) -> (Vec7, Vec7, Mat7, Vec7, TipMotion) {
         let q = crate::controller::test_support::random_q(model, rng);
         let qd = Vec7::from_fn(|i, _| rng.random_range(-speed..speed) * limit[i]);
         model.update(data, &q, &qd);

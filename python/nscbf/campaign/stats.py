@@ -19,11 +19,16 @@ RESTORED_RATIO = 0.99
 RESTORE_WITHIN_S = 2.0
 
 
-def restored_late(m: Mapping[str, Any]) -> bool:
-    """The last demanding row ended at least RESTORE_WITHIN_S before the end, and k and d were not back
-    within RESTORE_WITHIN_S of it (rows of campaigns run before the metrics count as in time)."""
+def released_early(m: Mapping[str, Any]) -> bool:
+    """The last demanding row ended at least RESTORE_WITHIN_S before the end (time left to restore)."""
     release, duration = m.get("stiffness_release_t"), m.get("duration_s")
-    if release is None or duration is None or release > duration - RESTORE_WITHIN_S:
+    return release is not None and duration is not None and release <= duration - RESTORE_WITHIN_S
+
+
+def restored_late(m: Mapping[str, Any]) -> bool:
+    """released_early, and k and d were not back within RESTORE_WITHIN_S of it (rows of campaigns run
+    before the metrics count as in time)."""
+    if not released_early(m):
         return False
     restore = m.get("stiffness_restore_s", 0.0)
     return restore is None or restore > RESTORE_WITHIN_S
