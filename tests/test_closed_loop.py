@@ -175,15 +175,17 @@ def test_speed_guard_holds_qd_max_through_a_near_singular_posture() -> None:
 
 def test_speed_guard_holds_the_tip_speed_toward_a_far_reference(tmp_path: Path) -> None:
     """A waypoint 0.52 m away (up, back and sideways, clear of the table) reached in 0.1 s with a stiffer
-    task (1500 N/m, as a user may set it): in MuJoCo (the tip speed of its true tip positions) the joints'
-    speeds add up to more than the Panda's 1.7 m/s without the tip's bound; with it (the default) the tip
-    stays within the guard's 0.95 x 1.7 m/s and every joint within 0.95 qd_max, in both variants, and the
-    tip still arrives."""
+    task (1500 N/m, as a user may set it) and the task spring's saturation off (it alone would keep the
+    tip slow here; the guard must hold whatever the laws ask): in MuJoCo (the tip speed of its true tip
+    positions) the joints' speeds add up to more than the Panda's 1.7 m/s without the tip's bound; with it
+    (the default) the tip stays within the guard's 0.95 x 1.7 m/s and every joint within 0.95 qd_max, in
+    both variants, and the tip still arrives."""
     q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
     probe = scn.load(scenario_file(tmp_path, q0=q0, duration=0.1, task=""))
     goal = np.asarray(scn.load_model(probe).pose(q0))[:3, 3] + [-0.3, 0.3, 0.3]
     path = scenario_file(tmp_path, q0=q0, duration=2.0, task=f"{{ t = 0.1, position = {goal.tolist()} }}", name="far")
-    path.write_text(path.read_text().replace("[controller]\n", "[controller]\ncartesian_stiffness = [1500.0, 1500.0, 1500.0, 50.0, 50.0, 50.0]\n"))
+    path.write_text(path.read_text().replace("[controller]\n", "[controller]\ncartesian_stiffness = [1500.0, 1500.0, 1500.0, 50.0, 50.0, 50.0]\n"
+                                                   + NO_TASK_SATURATION))
     sc = scn.load(path)
     off = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), tip_speed_max=1e3))
     unbounded = runner.run_variants(off, ["no_qp"], None, progress=False, record=False)[0].metrics
@@ -196,6 +198,44 @@ def test_speed_guard_holds_the_tip_speed_toward_a_far_reference(tmp_path: Path) 
         assert m["tip_speed_max_m_s"] <= 0.95 * 1.7 * 1.01
         assert m["qd_limit_ratio_max"] <= 0.95 * 1.01
         assert m["task_error_final_m"] < 0.005
+
+
+def test_task_spring_saturation_bounds_the_return_from_a_large_error(tmp_path: Path) -> None:
+    """The reference steps 0.32 m away at the start and stays there (an arm shoved far off its task sees
+    the same): in MuJoCo (the tip speed of its true tip positions) the saturated task spring brings the tip
+    back at the default 0.5 m/s at most, in both variants, and it arrives; with the linear spring of (14)
+    (the saturation off) it comes back at more than twice that. The recording's /controller says when the
+    spring was saturated."""
+    from nscbf.recording import read_recording
+
+    q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 2.0, 0.8])
+    probe = scn.load(scenario_file(tmp_path, q0=q0, duration=0.1, task=""))
+    goal = np.asarray(scn.load_model(probe).pose(q0))[:3, 3] + [-0.2, 0.2, 0.15]
+    path = scenario_file(tmp_path, q0=q0, duration=2.5, task=f"{{ t = 0.001, position = {goal.tolist()} }}", name="step")
+    sc = scn.load(path)
+    linear = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), task_velocity_limit=1e6,
+                                                     task_angular_velocity_limit=1e6))
+    fast = runner.run_variants(linear, ["no_qp"], None, progress=False, record=False)[0].metrics
+    res = {r.variant: r.metrics for r in runner.run_variants(sc, ["no_qp", "ns_qp"], None, progress=False, record=False)}
+    print(f"\ntip speed back from 0.32 m: {fast['tip_speed_max_m_s']:.3f} m/s with the linear spring, "
+          + ", ".join(f"{v} {m['tip_speed_max_m_s']:.3f} m/s" for v, m in res.items()) + " saturated")
+    assert fast["tip_speed_max_m_s"] > 2 * 0.5
+    for m in res.values():
+        assert m["contacts"] == 0 and m["tip_speed_max_m_s"] <= 0.5 * 1.01
+        assert m["task_error_final_m"] < 1e-3
+    rec = episode(path, "ns_qp", tmp_path / "rec")
+    ctl = read_recording(rec.mcap_path).topics["/controller"].fields
+    flags, err = np.asarray(ctl["task_spring_saturated"], dtype=bool), np.asarray(ctl["task_error_norm_m"])
+    # saturated exactly while the (true) error is beyond 0.5 m/s x 100 / 600 (the recording keeps the
+    # error to plotting precision: ticks within 1 mm of the threshold are not compared); the reference
+    # starts at the start pose, so the first tick has no error
+    x_s = 0.5 * 100.0 / 600.0
+    assert not flags[0] and flags[1] and not flags[-1]
+    clear = np.abs(err - x_s) > 1e-3
+    assert clear.sum() > 0.9 * len(err) and np.array_equal(flags[clear], err[clear] > x_s)
+
+
+NO_TASK_SATURATION = "task_velocity_limit = 1e6\ntask_angular_velocity_limit = 1e6\n"
 
 
 def hand_turn_scenario(tmp_path: Path, at: float = 0.5, angle: float = 2.4) -> Path:
@@ -249,8 +289,11 @@ def test_speed_guard_holds_the_tip_rotation_in_a_fast_hand_turn(tmp_path: Path) 
     """The hand turned 1.5 rad (within joint 7's range) within 0.2 s (hand_turn_scenario): in MuJoCo (the
     turn rate of its true tip orientations) the Cartesian impedance turns the tip faster than the Panda's
     2.5 rad/s without the rotational bound; with it (the default) the tip turns within the guard's 0.95 x
-    2.5 rad/s, in both variants, every joint within qd_max and off its stops, and the hand still arrives."""
-    sc = scn.load(hand_turn_scenario(tmp_path, at=0.2, angle=1.5))
+    2.5 rad/s, in both variants, every joint within qd_max and off its stops, and the hand still arrives.
+    The task spring's saturation is off: the guard must hold whatever the laws ask."""
+    path = hand_turn_scenario(tmp_path, at=0.2, angle=1.5)
+    path.write_text(path.read_text().replace("[controller]\n", "[controller]\n" + NO_TASK_SATURATION))
+    sc = scn.load(path)
     off = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), tip_angular_speed_max=1e3))
     unbounded = runner.run_variants(off, ["no_qp"], None, progress=False, record=False)[0].metrics
     res = {r.variant: r.metrics for r in runner.run_variants(sc, ["no_qp", "ns_qp"], None, progress=False, record=False)}

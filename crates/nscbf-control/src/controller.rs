@@ -7,7 +7,7 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3, Vector6};
 use nscbf_model::{Mat7, RobotData, RobotModel, Vec7};
 
 use crate::error::ControlError;
-use crate::impedance::{decoupling_torque, nullspace_torque, pose_error, task_feedforward_torque, task_torque, TaskSpace};
+use crate::impedance::{decoupling_torque, nullspace_torque, pose_error, saturate_task_error, task_feedforward_torque, task_torque, TaskSpace};
 use crate::limits::{Guarded, JointSpeedGuard, PositionLimits, TipMotion, TorqueLimiter};
 use crate::nullspace::{null_space, NullSpace, NullSpaceTracker};
 use crate::observer::{MomentumObserver, OBSERVER_GAIN};
@@ -210,10 +210,12 @@ impl Controller {
         let spring = z_dq.clamp(-saturation, saturation);
 
         let error = pose_error(&target, &data.tip_pose);
+        // The task spring pulls on the saturated error (task_velocity_limit); the telemetry keeps the true one.
+        let (spring_error, task_spring_saturated) = saturate_task_error(&error, settings.task_spring_saturation());
         let twist = data.jacobian * qd;
         let r = &input.reference;
         let mut tau_task =
-            task_torque(&data.jacobian, &error, &twist, &r.twist(), settings.cartesian_stiffness(), settings.cartesian_damping());
+            task_torque(&data.jacobian, &spring_error, &twist, &r.twist(), settings.cartesian_stiffness(), settings.cartesian_damping());
         // J M^-1 and Lambda^-1's factor, once for both compensations (None at rank loss: both are then zero).
         let task_space = if settings.task_feedforward() || settings.coriolis_decoupling() {
             TaskSpace::new(&data.jacobian, &mass_inv)
@@ -307,6 +309,7 @@ impl Controller {
         n.z = ns.z.into();
         n.z_dq = z_dq;
         n.spring_saturated = z_dq.abs() > saturation;
+        n.task_spring_saturated = task_spring_saturated;
         n.v_n = v_n;
         n.m_n = ns.m_n;
         n.manipulability = ns.manipulability;
@@ -575,7 +578,9 @@ mod tests {
     #[test]
     fn commanded_torque_respects_limits_and_rate_from_gravity() {
         // Without the speed guard, which would otherwise bound the accelerations that saturate the torque.
-        let settings = ControllerSettings::builder().variant(Variant::NoQp).speed_guard(false).build().unwrap();
+        // And with the paper's linear task spring: the saturated one would pull with at most 50 N.
+        let settings =
+            ControllerSettings::builder().variant(Variant::NoQp).speed_guard(false).task_velocity_limit(1e6).build().unwrap();
         let mut c = Controller::new(panda(), settings, 1e-3).unwrap();
         let q = q0();
         c.reset(&q).unwrap();
@@ -755,6 +760,7 @@ mod tests {
                 .variant(Variant::NoQp)
                 .cartesian_stiffness([1000.0, 1000.0, 1000.0, 50.0, 50.0, 50.0])
                 .speed_guard(guard)
+                .task_velocity_limit(1e6) // the linear spring (14): the step's whole error pulls
                 .build()
                 .unwrap();
             let shift = |r: &mut TaskReference| r.position += Vector3::new(0.0, 0.2, 0.0);
@@ -783,6 +789,7 @@ mod tests {
                 .variant(Variant::NoQp)
                 .tip_speed_max(tip_speed_max)
                 .tip_angular_speed_max(if k == 0 { 1e3 } else { 2.5 })
+                .task_velocity_limit(1e6) // the linear spring (14): the step's whole error pulls
                 .build()
                 .unwrap();
             let shift = |r: &mut TaskReference| r.position += Vector3::new(0.1, 0.4, -0.2);
@@ -811,7 +818,13 @@ mod tests {
         // default) it stays within 0.95 of 2.5 rad/s and the hand still arrives.
         let (mut peak, mut joint_peak) = ([0.0f64; 2], [0.0f64; 2]);
         for (k, limit) in [1e3, 2.5].into_iter().enumerate() {
-            let settings = ControllerSettings::builder().variant(Variant::NoQp).tip_angular_speed_max(limit).build().unwrap();
+            // with the linear spring (14): the turn's whole error pulls
+            let settings = ControllerSettings::builder()
+                .variant(Variant::NoQp)
+                .tip_angular_speed_max(limit)
+                .task_angular_velocity_limit(1e6)
+                .build()
+                .unwrap();
             let turn = |r: &mut TaskReference| r.orientation *= nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 1.2);
             let c = rigid_body_run(settings, Vec7::from_column_slice(&Q_TOOL_DOWN), turn, 2000, |model, data, q, qd| {
                 model.update_kinematics(data, q);

@@ -21,6 +21,24 @@ pub fn pose_error(target: &Isometry3<f64>, pose: &Isometry3<f64>) -> Vector6<f64
     Vector6::new(dp.x, dp.y, dp.z, dr.x, dr.y, dr.z)
 }
 
+/// The task spring's error: each block (position, rotation) scaled down to the norm `limits[b]` where it is
+/// longer (direction kept), and whether either was. K times it is the gradient of a potential that is
+/// quadratic within the limit and linear beyond (for equal gains on a block's axes), so the law stays
+/// passive; it pulls with at most K times the limit.
+pub fn saturate_task_error(error: &Vector6<f64>, limits: [f64; 2]) -> (Vector6<f64>, bool) {
+    let mut out = *error;
+    let mut saturated = false;
+    for (b, &limit) in limits.iter().enumerate() {
+        let mut block = out.fixed_rows_mut::<3>(3 * b);
+        let norm = block.norm();
+        if norm > limit {
+            block *= limit / norm;
+            saturated = true;
+        }
+    }
+    (out, saturated)
+}
+
 /// (14): tau_task = J^T (K dxi - D (xi_dot - xi_dot_D)), K and D diagonal, xi_dot = J qd = [v; w].
 ///
 /// The paper damps xi_dot, which is right for a fixed reference. We damp the velocity error instead
@@ -209,6 +227,71 @@ mod tests {
             let err = (tau + grad).norm();
             assert!(err <= 1e-6 * (1.0 + tau.norm()), "tau {tau} vs -grad {}", -grad);
         }
+    }
+
+    /// The saturated spring's potential per block: 1/2 k |e|^2 within the limit x, k x (|e| - x / 2) beyond
+    /// (C1 at |e| = x), with isotropic gains k_p (position) and k_r (rotation).
+    fn saturated_potential(model: &RobotModel, data: &mut RobotData, q: &Vec7, target: &Isometry3<f64>, k: [f64; 2], x: [f64; 2]) -> f64 {
+        model.update_kinematics(data, q);
+        let e = pose_error(target, &data.tip_pose);
+        (0..2)
+            .map(|b| {
+                let n = e.fixed_rows::<3>(3 * b).norm();
+                if n <= x[b] {
+                    0.5 * k[b] * n * n
+                } else {
+                    k[b] * x[b] * (n - 0.5 * x[b])
+                }
+            })
+            .sum()
+    }
+
+    #[test]
+    fn saturated_task_spring_is_the_negative_gradient_of_a_huber_potential() {
+        let model = panda();
+        let mut data = RobotData::new(&model);
+        let mut rng = StdRng::seed_from_u64(11);
+        let (kp, kr) = (600.0, 50.0);
+        let k6 = [kp, kp, kp, kr, kr, kr];
+        let x = [0.05, 0.1];
+        let (mut beyond, mut within) = (0, 0);
+        for i in 0..200 {
+            let q = random_q(&model, &mut rng);
+            // small and large errors alternately
+            let scale = if i % 2 == 0 { 0.04 } else { 0.4 };
+            let offset = Vec7::from_fn(|_, _| rng.random_range(-scale..scale));
+            model.update_kinematics(&mut data, &(q + offset));
+            let target = data.tip_pose;
+            model.update_kinematics(&mut data, &q);
+            let e = pose_error(&target, &data.tip_pose);
+            let (es, saturated) = saturate_task_error(&e, x);
+            for b in 0..2 {
+                let (n, ns) = (e.fixed_rows::<3>(3 * b).norm(), es.fixed_rows::<3>(3 * b).norm());
+                if n > x[b] {
+                    beyond += 1;
+                    // the limit's length, the error's direction
+                    assert!((ns - x[b]).abs() < 1e-12 && (es.fixed_rows::<3>(3 * b) * n - e.fixed_rows::<3>(3 * b) * ns).norm() < 1e-12);
+                } else {
+                    within += 1;
+                    assert_eq!(es.fixed_rows::<3>(3 * b), e.fixed_rows::<3>(3 * b));
+                }
+            }
+            assert_eq!(saturated, e.fixed_rows::<3>(0).norm() > x[0] || e.fixed_rows::<3>(3).norm() > x[1]);
+            let z6 = Vector6::zeros();
+            let tau = task_torque(&data.jacobian, &es, &z6, &z6, &k6, &[1.0; 6]);
+            let h = 1e-6;
+            let grad = Vec7::from_fn(|i, _| {
+                let (mut qp, mut qm) = (q, q);
+                qp[i] += h;
+                qm[i] -= h;
+                (saturated_potential(&model, &mut data, &qp, &target, [kp, kr], x)
+                    - saturated_potential(&model, &mut data, &qm, &target, [kp, kr], x))
+                    / (2.0 * h)
+            });
+            assert!((tau + grad).norm() <= 1e-6 * (1.0 + tau.norm()), "tau {tau} vs -grad {}", -grad);
+        }
+        // both regimes of both blocks were exercised
+        assert!(beyond > 50 && within > 50, "beyond {beyond}, within {within}");
     }
 
     #[test]

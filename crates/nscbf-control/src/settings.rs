@@ -84,6 +84,8 @@ pub struct ControllerSettings {
     nullspace_stiffness: f64,
     nullspace_damping: f64,
     nullspace_velocity_limit: f64,
+    task_velocity_limit: f64,
+    task_angular_velocity_limit: f64,
     q_desired: QDesiredSettings,
     torque_limit_scale: f64,
     torque_rate_limit: f64,
@@ -137,6 +139,8 @@ impl Default for ControllerSettings {
             nullspace_stiffness: 10.0,
             nullspace_damping: 3.5,
             nullspace_velocity_limit: 0.5,
+            task_velocity_limit: 0.5,
+            task_angular_velocity_limit: 1.0,
             q_desired: QDesiredSettings::default(),
             torque_limit_scale: 1.0,
             torque_rate_limit: 1000.0,
@@ -208,6 +212,11 @@ impl ControllerSettings {
                 format!("must be > 0 (a very large value, e.g. 1e6, switches the saturation off), got {}", self.nullspace_velocity_limit),
             ));
         }
+        for (key, x) in [("task_velocity_limit", self.task_velocity_limit), ("task_angular_velocity_limit", self.task_angular_velocity_limit)] {
+            if !(x > 0.0) {
+                return Err(SettingsError::new(key, format!("must be > 0 (a very large value, e.g. 1e6, switches the saturation off), got {x}")));
+            }
+        }
         let qd = &self.q_desired;
         if !(1..=1000).contains(&qd.max_iterations) {
             return Err(SettingsError::new("q_desired.max_iterations", format!("must be in 1..=1000, got {}", qd.max_iterations)));
@@ -278,6 +287,33 @@ impl ControllerSettings {
     /// The saturation of the spring's displacement (rad): |Z dq| beyond it pulls no harder.
     pub fn nullspace_spring_saturation(&self) -> f64 {
         self.nullspace_velocity_limit * self.nullspace_damping / self.nullspace_stiffness
+    }
+    /// Tip speed (m/s) the task spring may drive against the task damper: see [`Self::task_spring_saturation`].
+    pub fn task_velocity_limit(&self) -> f64 {
+        self.task_velocity_limit
+    }
+    /// Tip turn rate (rad/s) the task spring may drive against the task damper.
+    pub fn task_angular_velocity_limit(&self) -> f64 {
+        self.task_angular_velocity_limit
+    }
+    /// The norms (m, rad) at which the task spring's position and rotation errors saturate: the limit
+    /// velocity times the least D_i / K_i of the block's axes (those with K_i > 0), so that beyond it the
+    /// spring pulls no harder than the damper brakes at that velocity (exactly so for equal gains on the
+    /// three axes, the default). Infinite (no saturation) where a block has no stiffness, or has an axis
+    /// with stiffness and no damping (no damper to set the speed against).
+    pub fn task_spring_saturation(&self) -> [f64; 2] {
+        let block = |first: usize, v: f64| {
+            let ratio = (first..first + 3)
+                .filter(|&i| self.cartesian_stiffness[i] > 0.0)
+                .map(|i| self.cartesian_damping[i] / self.cartesian_stiffness[i])
+                .fold(f64::INFINITY, f64::min);
+            if ratio > 0.0 {
+                v * ratio
+            } else {
+                f64::INFINITY
+            }
+        };
+        [block(0, self.task_velocity_limit), block(3, self.task_angular_velocity_limit)]
     }
     /// The q_D solver's settings.
     pub fn q_desired(&self) -> &QDesiredSettings {
@@ -393,6 +429,21 @@ impl ControllerSettingsBuilder {
     /// to the task. Without it k_n = 10 at |Z dq| = 1.6 rad drives v_N to several rad/s.
     pub fn nullspace_velocity_limit(mut self, v: f64) -> Self {
         self.inner.nullspace_velocity_limit = v;
+        self
+    }
+    /// Default 0.5 m/s: the task spring's pull saturates where K |p_D - p| would exceed D times this speed,
+    /// so that after a large error (a shove by a person, a far reference) the tip comes back at about this
+    /// speed rather than at whatever the stiffness times the error gives (an arm shoved far off its task
+    /// otherwise swings back at the speed guard's limit; docs/nominal-controller.md). Collaborative robots
+    /// move at 0.25-1 m/s; with the default gains the saturation starts at 83 mm of error, far above the
+    /// tracking errors of normal work. A very large value (1e6) gives the paper's linear spring (14).
+    pub fn task_velocity_limit(mut self, v: f64) -> Self {
+        self.inner.task_velocity_limit = v;
+        self
+    }
+    /// Default 1 rad/s: the same for the rotation error (saturating at 0.12 rad with the default gains).
+    pub fn task_angular_velocity_limit(mut self, w: f64) -> Self {
+        self.inner.task_angular_velocity_limit = w;
         self
     }
     /// Default 10.
@@ -586,6 +637,8 @@ mod tests {
         assert_eq!(err(r#"{"tip_speed_max": 0}"#).key, "tip_speed_max");
         assert_eq!(err(r#"{"tip_angular_speed_max": -2.5}"#).key, "tip_angular_speed_max");
         assert_eq!(err(r#"{"joint_limit_margin": -0.1}"#).key, "joint_limit_margin");
+        assert_eq!(err(r#"{"task_velocity_limit": 0}"#).key, "task_velocity_limit");
+        assert_eq!(err(r#"{"task_angular_velocity_limit": -1}"#).key, "task_angular_velocity_limit");
         assert_eq!(err(r#"{"joint_limit_deceleration": 0}"#).key, "joint_limit_deceleration");
         assert_eq!(err(r#"{"safety": {"fallback_min_gain": 1.5}}"#).key, "safety.fallback_min_gain");
         assert_eq!(err(r#"{"safety": {"fallback_min_gain": -0.1}}"#).key, "safety.fallback_min_gain");
@@ -604,6 +657,23 @@ mod tests {
         assert_eq!(back.to_json(), json);
         assert_eq!(back.safety().activation_h, f64::INFINITY);
         assert_eq!(back.safety().activation_distance, 0.5);
+    }
+
+    #[test]
+    fn task_spring_saturates_where_the_spring_would_outpull_the_damper_at_the_limit_speed() {
+        // defaults: 0.5 m/s x 100 / 600 and 1 rad/s x 6 / 50
+        let [xp, xr] = ControllerSettings::default().task_spring_saturation();
+        assert!((xp - 0.5 * 100.0 / 600.0).abs() < 1e-15 && (xr - 6.0 / 50.0).abs() < 1e-15);
+        // the stiffest axis (least D / K) sets it; an axis without stiffness does not count
+        let s = ControllerSettings::builder()
+            .cartesian_stiffness([600.0, 1200.0, 0.0, 50.0, 50.0, 50.0])
+            .task_velocity_limit(0.3)
+            .build()
+            .unwrap();
+        assert!((s.task_spring_saturation()[0] - 0.3 * 100.0 / 1200.0).abs() < 1e-15);
+        // a stiff axis without damping: no speed to saturate at, so no saturation
+        let s = ControllerSettings::builder().cartesian_damping([100.0, 0.0, 100.0, 6.0, 6.0, 6.0]).build().unwrap();
+        assert_eq!(s.task_spring_saturation(), [f64::INFINITY, xr]);
     }
 
     #[test]

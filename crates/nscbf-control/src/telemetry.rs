@@ -33,6 +33,9 @@ pub struct NominalTelemetry {
     /// |Z dq| beyond the spring's saturation (nullspace_velocity_limit d_n / k_n): the spring pulls with
     /// its saturated force.
     pub spring_saturated: bool,
+    /// The task spring's position or rotation error beyond its saturation (task_velocity_limit and
+    /// task_angular_velocity_limit times D / K): it pulls with its saturated force.
+    pub task_spring_saturated: bool,
     /// v_N = N qd (rad/s).
     pub v_n: f64,
     /// M_N = Z M Z^T (kg m^2).
@@ -110,6 +113,7 @@ pub const NOMINAL_TELEMETRY_SCHEMA: &str = r##"{
     "z": {"$ref": "#/$defs/joint", "description": "unit null-space vector Z of the tip Jacobian"},
     "z_dq": {"type": "number", "description": "Z (q_D - q) (rad)"},
     "spring_saturated": {"type": "boolean", "description": "|Z dq| beyond the null-space spring's saturation"},
+    "task_spring_saturated": {"type": "boolean", "description": "the task error beyond the task spring's saturation"},
     "v_n": {"type": "number", "description": "null-space velocity N qd (rad/s)"},
     "m_n": {"type": "number", "description": "null-space inertia Z M Z^T (kg m^2)"},
     "manipulability": {"type": "number", "description": "sqrt(det(J J^T))"},
@@ -130,7 +134,7 @@ pub const NOMINAL_TELEMETRY_SCHEMA: &str = r##"{
     "rank_deficient": {"type": "boolean", "description": "J lost rank; Z kept from the previous tick"}
   },
   "required": ["t", "tau", "tau_task", "tau_ns", "tau_qp", "tau_gravity", "task_error", "task_error_norm_m",
-    "task_error_norm_rad", "z", "z_dq", "spring_saturated", "v_n", "m_n", "manipulability", "k_n", "d_n", "k_n_applied",
+    "task_error_norm_rad", "z", "z_dq", "spring_saturated", "task_spring_saturated", "v_n", "m_n", "manipulability", "k_n", "d_n", "k_n_applied",
     "d_n_applied", "q_d", "q_mid_dist", "q_d_residual", "q_d_stationarity", "q_d_iterations", "q_d_converged",
     "q_d_outside_limits", "torque_saturated", "rate_limited", "speed_guarded", "rank_deficient"],
   "additionalProperties": false

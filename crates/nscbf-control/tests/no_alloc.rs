@@ -135,7 +135,10 @@ fn step_allocates_nothing_of_its_own() {
     // (the tip's projections walk their breakpoints and search the second multiplier), and nothing is
     // allocated beyond Clarabel's own per solve.
     let mut far = TaskReference::fixed(&lp.data.tip_pose);
-    lp.controller = Controller::new(lp.model.clone(), ControllerSettings::default(), 1e-3).expect("valid controller");
+    // The paper's linear task spring: with the saturated one (the default) this step asks too little to
+    // bind the tip's bounds.
+    let linear = ControllerSettings::builder().task_velocity_limit(1e6).task_angular_velocity_limit(1e6).build().expect("valid");
+    lp.controller = Controller::new(lp.model.clone(), linear, 1e-3).expect("valid controller");
     (lp.q, lp.qd) = (q, Vec7::zeros());
     lp.model.update_kinematics(&mut lp.data, &q);
     far.position = lp.data.tip_pose.translation.vector + Vector3::new(0.1, 0.4, -0.2);

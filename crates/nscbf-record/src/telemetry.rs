@@ -133,6 +133,7 @@ pub(crate) fn nominal(out: &mut proto::NominalTelemetry, tel: &NominalTelemetry)
     out.speed_guarded = tel.speed_guarded;
     out.rank_deficient = tel.rank_deficient;
     out.spring_saturated = tel.spring_saturated;
+    out.task_spring_saturated = tel.task_spring_saturated;
 }
 
 fn count(n: usize) -> u32 {
