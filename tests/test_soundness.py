@@ -13,7 +13,7 @@ def row(index: int, variant: str, **kw) -> dict:
             "qd_limit_ratio_max": 0.5, "tip_speed_max_m_s": 0.2, "k_n_final_ratio": 1.0, "d_n_final_ratio": 1.0,
             "qp_infeasible_ticks": 0, "main_task_deviation_m": 0.0, "main_task_deviation_rad": 0.0,
             "stiffness_release_t": None, "duration_s": 7.0, "stiffness_restore_s": None, "main_task_flag": None,
-            "q_limit_violation_ticks": 0, "tip_angular_speed_max_rad_s": 0.1}
+            "q_limit_violation_ticks": 0, "tip_angular_speed_max_rad_s": 0.1, "task_error_final_m": 0.0}
     return {**base, **kw}
 
 
@@ -21,7 +21,8 @@ def test_criteria_count_pairs_contacts_and_restoration(tmp_path: Path) -> None:
     rows = [
         row(0, "no_qp"), row(0, "ns_qp", h_min=0.05, d_min_m=0.29),  # worse on both -> counted
         row(1, "no_qp", contacts=5, qd_limit_ratio_max=2.0, q_limit_violation_ticks=3, tip_angular_speed_max_rad_s=3.0),
-        row(1, "ns_qp", contacts=5, qd_limit_ratio_max=1.5, main_task_deviation_m=0.01, main_task_flag="contact"),
+        row(1, "ns_qp", contacts=5, qd_limit_ratio_max=1.5, main_task_deviation_m=0.01, main_task_flag="contact",
+            task_error_final_m=0.2),
         row(2, "no_qp"), row(2, "ns_qp", stiffness_release_t=2.0, stiffness_restore_s=3.0, k_n_final_ratio=0.5,
                              q_limit_violation_ticks=1),
         row(3, "no_qp"), row(3, "ns_qp", stiffness_release_t=2.0, stiffness_restore_s=0.5, main_task_deviation_m=0.003),
@@ -50,6 +51,8 @@ def test_criteria_count_pairs_contacts_and_restoration(tmp_path: Path) -> None:
     assert c["ns_qp: a joint beyond its position limit, episodes without contact"].startswith("1 / 4")
     assert c["no_qp: a joint beyond its position limit"].startswith("1 / 5")
     assert c["no_qp: a joint beyond its position limit, episodes without contact"].startswith("0 / 4")
+    assert c["ns_qp: more than 5 cm off its task at the end, episodes with contact"].startswith("1 / 1")
+    assert c["no_qp: more than 5 cm off its task at the end, episodes with contact"].startswith("0 / 1")
 
 
 def test_cli_refuses_a_folder_without_results(tmp_path: Path, capsys) -> None:

@@ -11,6 +11,8 @@ Episodes are paired by index; a pair counts only when both variants ran without 
   tip_angular_speed_max_rad_s > 2.5 rad/s (the Panda's rotational limit), where the folder has it;
 - joint position: episodes with a joint beyond its position limit (q_limit_violation_ticks > 0: in
   MuJoCo's limit constraint, the mechanical stop), per variant, likewise, where the folder has it;
+- back on the task: episodes with contact whose tip ends more than 5 cm off its reference, per variant (an
+  arm shoved far off its task that did not return in the 2 s after the head left);
 - worse than nothing: ns_qp's h_min below no_qp's by more than 0.01 m/s and its d_min_m below no_qp's by
   more than 2 mm;
 - stiffness restored at the end (k and d of ns_qp within 1 % of nominal, k_n_final_ratio/d_n_final_ratio;
@@ -41,6 +43,8 @@ import pyarrow.parquet as pq
 from nscbf.campaign.stats import released_early, restored_late
 
 RESTORED_TOL = 0.01
+#: An arm this far from its task at the end of an episode never came back to it (m).
+OFF_TASK_M = 0.05
 
 
 def pairs(folder: Path) -> list[tuple[dict[str, Any], dict[str, Any]]]:
@@ -86,6 +90,11 @@ def criteria(folder: Path) -> dict[str, str]:
             out[f"{v}: {label}"] = _pct(sum((_num(x[idx], key) or 0) > limit for x in p), n)
             out[f"{v}: {label}, episodes without contact"] = _pct(sum((_num(x[idx], key) or 0) > limit for x in free),
                                                                   len(free))
+        if p and "task_error_final_m" in p[0][idx]:
+            # after a shove: did the arm come back to its task by the end (the head leaves 2 s before it)?
+            touched = [x for x in p if x[idx].get("contacts")]
+            out[f"{v}: more than {OFF_TASK_M * 100:.0f} cm off its task at the end, episodes with contact"] = _pct(
+                sum((_num(x[idx], "task_error_final_m") or 0) > OFF_TASK_M for x in touched), len(touched))
         if p and "q_limit_violation_ticks" in p[0][idx]:
             beyond = {id(x) for x in p if (_num(x[idx], "q_limit_violation_ticks") or 0) > 0}
             out[f"{v}: a joint beyond its position limit"] = _pct(len(beyond), n)
