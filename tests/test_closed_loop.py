@@ -153,6 +153,31 @@ def test_task_feedforward_removes_the_posture_effect(join_boxes) -> None:
     assert abs(res["ns_qp"].metrics["h_min"] - join_boxes["ns_qp"].metrics["h_min"]) < 0.01
 
 
+def test_fallback_look_ahead_keeps_a_self_motion_that_carries_a_link_away() -> None:
+    """assembly_cell episode 962 (no contact): the head leans toward the upper arm while the self-motion
+    is carrying panda_link4 away; the one-tick least violation (fallback_horizon = 0) drops k_n to its floor
+    for a sliver of the shoulder row's dh/dt, stops that motion, and ends less safe than constant stiffness
+    (in MuJoCo's true state, h_min and D_min below no_qp's). With the look-ahead (the default) it heads back
+    to nominal where that is predicted safer: h_min and D_min at no_qp's or better."""
+    from nscbf.campaign import family as fam
+
+    sc = fam.sample(fam.load(REPO / "scenarios" / "families" / "assembly_cell.toml"), 962).scenario
+    res = {r.variant: r.metrics for r in runner.run_variants(sc, ["no_qp", "ns_qp"], None, progress=False,
+                                                              record=False)}
+    ctl = scn._thaw(sc.controller)
+    ctl.setdefault("safety", {})["fallback_horizon"] = 0.0
+    one_tick = dataclasses.replace(sc, controller=ctl)
+    myopic = runner.run_variants(one_tick, ["ns_qp"], None, progress=False, record=False)[0].metrics
+    a, b = res["ns_qp"], res["no_qp"]
+    print(f"\nh_min: no_qp {b['h_min']:.3f}, ns_qp {a['h_min']:.3f} with the look-ahead, {myopic['h_min']:.3f} without; "
+          f"D_min {b['d_min_m']:.4f}, {a['d_min_m']:.4f}, {myopic['d_min_m']:.4f} m")
+    for m in (a, b, myopic):
+        assert m["contacts"] == 0
+    assert myopic["h_min"] < b["h_min"] - 0.1 and myopic["d_min_m"] < b["d_min_m"] - 0.002
+    assert a["h_min"] >= b["h_min"] - 0.001 and a["d_min_m"] >= b["d_min_m"] - 0.001
+    assert a["fallback_ticks"] > 0
+
+
 def test_speed_guard_holds_qd_max_through_a_near_singular_posture() -> None:
     """assembly_cell episode 981: its random task takes ns_qp's arm through a near-singular posture, where
     tracking the reference asks more joint speed than the Panda has (docs/soundness.md). With the joint speed guard (default) no joint of either variant exceeds the guard's 0.95 qd_max

@@ -51,6 +51,8 @@ fn bench(c: &mut Criterion) {
             },
             z: &z,
             dq: &dq,
+            q: &q,
+            spring_saturation: f64::INFINITY,
             spring_potential: 0.5 * z.dot(&dq).powi(2),
             m_n,
             k_n: 20.0,

@@ -249,6 +249,8 @@ impl Controller {
             },
             z: &ns.z,
             dq: &dq,
+            q,
+            spring_saturation: saturation,
             spring_potential: saturated_spring_potential(z_dq, saturation),
             m_n: ns.m_n,
             k_n,

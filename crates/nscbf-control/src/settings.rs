@@ -642,6 +642,8 @@ mod tests {
         assert_eq!(err(r#"{"joint_limit_deceleration": 0}"#).key, "joint_limit_deceleration");
         assert_eq!(err(r#"{"safety": {"fallback_min_gain": 1.5}}"#).key, "safety.fallback_min_gain");
         assert_eq!(err(r#"{"safety": {"fallback_min_gain": -0.1}}"#).key, "safety.fallback_min_gain");
+        assert_eq!(err(r#"{"safety": {"fallback_horizon": 2.0}}"#).key, "safety.fallback_horizon");
+        assert_eq!(err(r#"{"safety": {"fallback_horizon": -0.1}}"#).key, "safety.fallback_horizon");
         assert_eq!(err(r#"{"speed_guard": "on"}"#).key, "speed_guard");
     }
 

@@ -160,4 +160,19 @@ fn step_allocates_nothing_of_its_own() {
     let (allocations, solved) = lp.run(1000);
     assert_eq!(solved, 0);
     assert_eq!(allocations, 0, "{allocations} heap allocations in 1000 ticks with coriolis_decoupling");
+
+    // The head inside the elbow's protective distance and closing on it: the rows cannot all hold, and the
+    // least-violation fallback with its look-ahead (fallback_horizon, the default) runs on most ticks; its
+    // predictions (forward kinematics, the null-space mode) allocate nothing either.
+    lp.controller = Controller::new(lp.model.clone(), ControllerSettings::default(), 1e-3).expect("valid controller");
+    (lp.q, lp.qd) = (q, Vec7::zeros());
+    lp.controller.reset(&q).expect("reset at a regular configuration");
+    lp.head = [Obstacle::sphere(elbow + Vector3::new(0.0, 0.17, 0.0), Vector3::new(0.0, -0.8, 0.0), 0.1), forearm(elbow + Vector3::new(0.0, 3.5, 0.0))];
+    lp.run(50);
+    let before = lp.controller.telemetry().safety.fallback_ticks;
+    let (allocations, solved) = lp.run(1000);
+    let fallback = lp.controller.telemetry().safety.fallback_ticks - before;
+    assert!(fallback > 500, "the fallback must run in the measured ticks (on {fallback} of 1000)");
+    assert_eq!(allocations, solved * per_solve, "{allocations} allocations in 1000 ticks in the fallback, {solved} solves");
+    eprintln!("no_alloc: the fallback on {fallback} of 1000 ticks, {solved} Clarabel solves");
 }

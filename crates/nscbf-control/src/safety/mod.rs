@@ -9,6 +9,7 @@
 pub mod alpha;
 pub mod barrier;
 pub mod capsule;
+mod horizon;
 pub mod qp;
 mod settings;
 pub mod tank;
@@ -30,6 +31,7 @@ pub use telemetry::{Fallback, PerCapsule, SafetyTelemetry, MAX_CAPSULES, SAFETY_
 use barrier::{barrier_row, RowContext};
 use qp::row_norm;
 use capsule::{BodyTerms, ClosestPoint, WorldSegment};
+use horizon::{Horizon, NullMode, Situation};
 use tank::TankTick;
 
 /// An obstacle as the controller sees it: a sphere (a head, a hand) or a capsule (a forearm, a torso),
@@ -129,6 +131,10 @@ pub struct SafetyInput<'a> {
     pub z: &'a Vec7,
     /// dq = q_D - q.
     pub dq: &'a Vec7,
+    /// Joint positions q.
+    pub q: &'a Vec7,
+    /// The null-space spring's saturation x_s (rad): it acts on clamp(Z dq, -x_s, x_s).
+    pub spring_saturation: f64,
     /// phi(Z dq): the saturated null-space spring's potential per unit stiffness (J per Nm/rad).
     pub spring_potential: f64,
     /// Null-space inertia M_N = Z M Z^T.
@@ -179,7 +185,7 @@ pub struct BarrierInput<'a> {
 
 /// One capsule as the layer keeps it (copied from the model once).
 #[derive(Debug, Clone, Copy)]
-struct CapsuleSpec {
+pub(crate) struct CapsuleSpec {
     frame: usize,
     a: Vector3<f64>,
     b: Vector3<f64>,
@@ -279,6 +285,8 @@ pub struct SafetyLayer {
     /// lo, hi of the last tick's box.
     last_box: ([f64; 2], [f64; 2]),
     bodies: BodyTerms,
+    /// The fallback's look-ahead (`fallback_horizon`).
+    horizon: Horizon,
     telemetry: SafetyTelemetry,
 }
 
@@ -320,6 +328,7 @@ impl SafetyLayer {
             proposed: LayerState::initial(settings),
             last_box: ([0.0; 2], [0.0; 2]),
             bodies: BodyTerms::default(),
+            horizon: Horizon::new(model, n_pairs),
             telemetry: SafetyTelemetry::default(),
         };
         layer.reset();
@@ -606,14 +615,14 @@ impl SafetyLayer {
                 out.z = Self::shutdown(input, bounds);
                 out.fallback = Fallback::Shutdown;
             }
-            InfeasiblePolicy::LeastViolation => self.least_violation(bounds, &mut out),
+            InfeasiblePolicy::LeastViolation => self.least_violation(input, bounds, &mut out),
         }
         out
     }
 
     /// The least worst barrier violation (see [`least_violation`]); if its first stage fails, last
     /// tick's z is held (inside this tick's box; `repair` keeps the tank).
-    fn least_violation(&mut self, bounds: &Bounds, out: &mut Outcome) {
+    fn least_violation(&mut self, input: &SafetyInput<'_>, bounds: &Bounds, out: &mut Outcome) {
         let (lo, hi) = (bounds.lo, bounds.hi);
         // nominal: no variation, as far as this tick's box allows
         let z_nominal = bounds.clamp([0.0; 2]);
@@ -627,7 +636,7 @@ impl SafetyLayer {
         }
         match lv.z {
             Some(z) => {
-                out.z = z;
+                out.z = if self.settings.fallback_horizon > 0.0 { self.look_ahead(input, bounds, z_nominal, z) } else { z };
                 out.slack = lv.first.s;
                 out.fallback = Fallback::LeastViolation;
             }
@@ -635,6 +644,40 @@ impl SafetyLayer {
                 out.z = bounds.clamp(bounds.prev);
                 out.fallback = Fallback::Hold;
             }
+        }
+    }
+
+    /// The least violation `least`, or `nominal` (z = 0 as far as this tick's box allows) where heading back
+    /// to nominal is predicted safer over the horizon (`safety/horizon.rs`).
+    fn look_ahead(&mut self, input: &SafetyInput<'_>, bounds: &Bounds, nominal: [f64; 2], least: [f64; 2]) -> [f64; 2] {
+        let b = &input.barrier;
+        let accel = b.mass_inv * (b.u_nominal - b.data.coriolis_qd);
+        let situation = Situation {
+            model: b.model,
+            capsules: &self.capsules,
+            rows: &self.rows,
+            obstacles: b.obstacles,
+            q: input.q,
+            qd: b.qd,
+            accel: &accel,
+            z: input.z,
+            mode: NullMode {
+                m_n: input.m_n,
+                k_n: input.k_n,
+                d_n: input.d_n,
+                x: input.z.dot(input.dq),
+                x_s: input.spring_saturation,
+                v_n: b.v_n,
+                a_n: b.n_t.dot(&accel),
+            },
+            a_br: self.settings.a_br,
+            horizon: self.settings.fallback_horizon,
+        };
+        let rate = [bounds.step[0] / input.dt, bounds.step[1] / input.dt];
+        if self.horizon.nominal_is_safer(&situation, bounds.prev, least, rate, input.dt, bounds.lo_static, bounds.hi_static) {
+            nominal
+        } else {
+            least
         }
     }
 

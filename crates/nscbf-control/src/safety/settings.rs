@@ -156,6 +156,12 @@ pub struct SafetySettings {
     /// 0 (the default): always the plain least violation. 0.2 halves the assembly_cell episodes where ns_qp
     /// ends worse than no_qp but lowers ns_qp's h_min in a third of the others (docs/soundness.md).
     pub fallback_min_gain: f64,
+    /// Look-ahead of `least_violation` (s), in [0, 1]: on each fallback tick, following the least
+    /// violation and heading back to nominal (z toward 0 at the rate limits) are each predicted over this
+    /// horizon on the arm's own geometry, and the tick's z is the nominal one where heading back keeps the
+    /// worst predicted h higher (`safety/horizon.rs`, docs/safety.md "Infeasibility"). 0: the one-tick
+    /// least violation. Default [`FALLBACK_HORIZON`].
+    pub fallback_horizon: f64,
     /// Clarabel's limits and tolerances.
     pub solver: QpSolverSettings,
 }
@@ -191,6 +197,7 @@ impl Default for SafetySettings {
             infeasible: InfeasiblePolicy::LeastViolation,
             slack_weight: 1e4,
             fallback_min_gain: FALLBACK_MIN_GAIN,
+            fallback_horizon: FALLBACK_HORIZON,
             solver: QpSolverSettings::default(),
         }
     }
@@ -198,6 +205,12 @@ impl Default for SafetySettings {
 
 /// The default `fallback_min_gain`: the plain least violation (docs/soundness.md, "Tried").
 pub const FALLBACK_MIN_GAIN: f64 = 0.0;
+
+/// The default `fallback_horizon` (s): long enough for a change of k and d at their rate limits to move
+/// the arm (0.1 s at 200 Nm/rad/s is 20 Nm/rad), short enough for the constant-velocity obstacle and the
+/// held nominal acceleration to hold; a longer one was worse on the assembly_cell family
+/// (docs/soundness.md).
+pub const FALLBACK_HORIZON: f64 = 0.1;
 
 fn positive(key: &str, v: f64) -> Result<(), SettingsError> {
     if v > 0.0 && v.is_finite() {
@@ -268,6 +281,9 @@ impl SafetySettings {
         positive("slack_weight", self.slack_weight)?;
         if !(0.0..=1.0).contains(&self.fallback_min_gain) {
             return Err(SettingsError::new("fallback_min_gain", format!("must be in [0, 1], got {}", self.fallback_min_gain)));
+        }
+        if !(0.0..=1.0).contains(&self.fallback_horizon) {
+            return Err(SettingsError::new("fallback_horizon", format!("must be in [0, 1] s, got {}", self.fallback_horizon)));
         }
         self.solver.validate()
     }

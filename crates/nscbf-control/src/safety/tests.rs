@@ -41,6 +41,7 @@ fn random_vec3(rng: &mut StdRng, scale: f64) -> Vector3<f64> {
 /// J^T J) so that the test does not depend on the controller's code.
 struct State {
     data: RobotData,
+    q: Vec7,
     qd: Vec7,
     mass_inv: Mat7,
     z: Vec7,
@@ -67,7 +68,7 @@ fn state(model: &RobotModel, q: Vec7, qd: Vec7, dq: Vec7, u: Vec7) -> State {
     let m_n = (z.transpose() * data.mass * z)[0];
     let n_t = data.mass * z / m_n;
     let v_n = n_t.dot(&qd);
-    State { data, qd, mass_inv, z, n_t, dq, v_n, m_n, u }
+    State { data, q, qd, mass_inv, z, n_t, dq, v_n, m_n, u }
 }
 
 fn input<'a>(model: &'a RobotModel, s: &'a State, obstacles: &'a [Obstacle], k_n: f64, d_n: f64, apply: bool) -> SafetyInput<'a> {
@@ -85,6 +86,8 @@ fn input<'a>(model: &'a RobotModel, s: &'a State, obstacles: &'a [Obstacle], k_n
         },
         z: &s.z,
         dq: &s.dq,
+        q: &s.q,
+        spring_saturation: f64::INFINITY,
         spring_potential: 0.5 * s.z.dot(&s.dq).powi(2),
         m_n: s.m_n,
         k_n,
