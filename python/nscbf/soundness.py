@@ -186,6 +186,7 @@ MECHANISMS_OFF: dict[str, dict[str, Any]] = {
     "joint and null-space speed rows": {"safety": {"speed_limit_fraction": 1.0, "speed_gamma": 1e6,
                                                    "nullspace_speed_limit": 1e6}},
     "least-violation fallback (-> shutdown)": {"safety": {"infeasible": "shutdown"}},
+    "the fallback's look-ahead": {"safety": {"fallback_horizon": 0.0}},
     "k and d rate limits": {"safety": {"k_rate_limit": 1e9, "d_rate_limit": 1e9}},
     "tank: spring potential, 5 J / 10 J (-> paper, 1 J / 2 J)": {
         "safety": {"tank": {"potential": "paper", "initial": 1.0, "max": 2.0}}},

@@ -1,17 +1,21 @@
 //! The fallback's look-ahead (`fallback_horizon`). Where the QP is infeasible the least violation is one
 //! tick's answer: it spends the null-space DoF on the worst row now, and can leave a worse state a moment
 //! later (docs/soundness.md, episode 962: it dropped k_n to 0.1, stopping the self-motion that was carrying
-//! another link away). Here each candidate z on the segment from the nominal z to the least violation is
-//! held over a short horizon; the null-space mode is integrated under it, the arm's configuration
-//! predicted from it, and every (capsule, obstacle) pair's barrier h evaluated on the arm's own geometry at
-//! those configurations, with the obstacle at constant velocity. The least violation is kept unless a
-//! candidate nearer nominal is predicted to keep the worst h higher.
+//! another link away). Here two plans of z are followed over a short horizon: following the least
+//! violation, and heading back to nominal at the rate limits. Under each the null-space mode is
+//! integrated, the arm's configuration predicted, and every (capsule, obstacle) pair's barrier h evaluated
+//! on the arm's own geometry at those configurations, with the obstacle at constant velocity. The least
+//! violation is kept unless heading back is predicted to keep the worst h higher.
 //!
-//! Prediction: q(t) = q + qd t + a t^2 / 2 + Z^T (theta_z(t) - theta_0(t)), a = M^-1 (u_nom - C qd) the
-//! nominal acceleration, theta the null-space coordinate of M_N theta'' = (k_n + dk) sat(x - theta)
-//! - (d_n + dd) theta' + f, f the rest of the null-space force (held), integrated for the candidate and
-//! for z = 0: only their difference moves the arm off the nominal extrapolation. h of a pair at a sample is
-//! sroot(2 a_br (d - D_s)) plus the rate of d from the previous sample.
+//! Prediction: q(t) = q + qd t + a t^2 / 2 + Z^T (theta_z(t) - theta_0(t)), with a = M^-1 (u_nom - C qd)
+//! the nominal acceleration and theta the null-space coordinate of
+//! M_N theta'' = (k_n + dk) sat(x - theta) - (d_n + dd) theta' + f (f the rest of the null-space force,
+//! held), integrated under the plan of z and under z = 0: only their difference moves the arm off the
+//! nominal extrapolation. h of a pair at a sample is sroot(2 a_br (d - D_s)) plus the rate of d from the
+//! previous sample.
+//!
+//! The plans compared are two ways on from the least violation's z, not candidates inside this tick's box:
+//! those differ by one tick's rate-limited step, which moves the arm by nothing the horizon can see.
 
 use nalgebra::Vector3;
 use nscbf_model::{RobotData, RobotModel, Vec7};
@@ -33,8 +37,9 @@ pub const PREFER_MARGIN: f64 = 1e-3;
 pub struct NullMode {
     /// M_N (kg m^2).
     pub m_n: f64,
-    /// Nominal k_n, d_n.
+    /// Nominal k_n (Nm/rad).
     pub k_n: f64,
+    /// Nominal d_n (Nms/rad).
     pub d_n: f64,
     /// Z (q_D - q), unsaturated (rad).
     pub x: f64,
@@ -51,8 +56,11 @@ pub struct NullMode {
 /// (the per-tick bounds of this tick, as the QP's box would let it).
 #[derive(Debug, Clone, Copy)]
 pub struct Plan {
+    /// z at the start (last tick's).
     pub from: [f64; 2],
+    /// Where z heads.
     pub target: [f64; 2],
+    /// Largest change per second of each component (infinite: at once).
     pub rate: [f64; 2],
 }
 
@@ -100,18 +108,26 @@ impl NullMode {
 
 /// What the look-ahead needs of the tick.
 pub struct Situation<'a> {
+    /// For the forward kinematics at the predicted configurations.
     pub model: &'a RobotModel,
+    /// The link capsules, in the rows' numbering.
     pub capsules: &'a [CapsuleSpec],
+    /// This tick's barrier rows: which pairs to predict, their D_s (d - gap) and present distance.
     pub rows: &'a [BarrierRow],
+    /// The obstacles, moved on at their velocity.
     pub obstacles: &'a [Obstacle],
+    /// The present joint positions and velocities.
     pub q: &'a Vec7,
     pub qd: &'a Vec7,
     /// The nominal joint acceleration M^-1 (u_nom - C qd).
     pub accel: &'a Vec7,
     /// Z^T.
     pub z: &'a Vec7,
+    /// The null-space mode the plans of z act on.
     pub mode: NullMode,
+    /// a_br of (31), for h at the predicted distances.
     pub a_br: f64,
+    /// The horizon (s).
     pub horizon: f64,
 }
 
@@ -123,6 +139,7 @@ pub struct Horizon {
 }
 
 impl Horizon {
+    /// Workspace for `model` and up to `max_rows` (capsule, obstacle) pairs: allocated here, once.
     pub fn new(model: &RobotModel, max_rows: usize) -> Self {
         Self { data: RobotData::new(model), previous: Vec::with_capacity(max_rows) }
     }
@@ -160,6 +177,7 @@ impl Horizon {
     /// higher, by [`PREFER_MARGIN`], than following the least violation (its z held, or its change this
     /// tick continued at the same pace, within the static box `lo`, `hi`). `prev` is last tick's z, `rate`
     /// the rate limits of z (per second).
+    #[allow(clippy::too_many_arguments)]
     pub fn nominal_is_safer(&mut self, s: &Situation<'_>, prev: [f64; 2], least: [f64; 2], rate: [f64; 2], dt: f64, lo: [f64; 2], hi: [f64; 2]) -> bool {
         let ticks = s.horizon / dt;
         let trend = [0, 1].map(|i| (prev[i] + (least[i] - prev[i]) * ticks).clamp(lo[i], hi[i].max(lo[i])));
