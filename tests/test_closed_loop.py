@@ -153,17 +153,23 @@ def test_task_feedforward_removes_the_posture_effect(join_boxes) -> None:
     assert abs(res["ns_qp"].metrics["h_min"] - join_boxes["ns_qp"].metrics["h_min"]) < 0.01
 
 
-def test_fallback_look_ahead_keeps_a_self_motion_that_carries_a_link_away() -> None:
+def test_fallback_look_ahead_keeps_a_self_motion_that_carries_a_link_away(tmp_path: Path) -> None:
     """assembly_cell episode 962 (no contact): the head leans toward the upper arm while the self-motion
     is carrying panda_link4 away; the one-tick least violation (fallback_horizon = 0) drops k_n to its floor
     for a sliver of the shoulder row's dh/dt, stops that motion, and ends less safe than constant stiffness
     (in MuJoCo's true state, h_min and D_min below no_qp's). With the look-ahead (the default) it heads back
-    to nominal where that is predicted safer: h_min and D_min at no_qp's or better."""
+    to nominal where that is predicted safer: h_min and D_min at no_qp's or better, and /safety names those
+    ticks' fallback "nominal"."""
     from nscbf.campaign import family as fam
+    from nscbf.recording import read_recording
 
     sc = fam.sample(fam.load(REPO / "scenarios" / "families" / "assembly_cell.toml"), 962).scenario
-    res = {r.variant: r.metrics for r in runner.run_variants(sc, ["no_qp", "ns_qp"], None, progress=False,
-                                                              record=False)}
+    res = {"no_qp": runner.run_variants(sc, ["no_qp"], None, progress=False, record=False)[0].metrics}
+    recorded = runner.run_episode(sc, "ns_qp", tmp_path, progress=False)
+    assert recorded.error is None, recorded.error
+    res["ns_qp"] = recorded.metrics
+    fallback = read_recording(recorded.mcap_path).topics["/safety"].fields["fallback"]
+    n_back, n_least = sum(f == "nominal" for f in fallback), sum(f == "least_violation" for f in fallback)
     ctl = scn._thaw(sc.controller)
     ctl.setdefault("safety", {})["fallback_horizon"] = 0.0
     one_tick = dataclasses.replace(sc, controller=ctl)
@@ -175,7 +181,8 @@ def test_fallback_look_ahead_keeps_a_self_motion_that_carries_a_link_away() -> N
         assert m["contacts"] == 0
     assert myopic["h_min"] < b["h_min"] - 0.1 and myopic["d_min_m"] < b["d_min_m"] - 0.002
     assert a["h_min"] >= b["h_min"] - 0.001 and a["d_min_m"] >= b["d_min_m"] - 0.001
-    assert a["fallback_ticks"] > 0
+    # both kinds of fallback tick occur, and they are all the fallback ticks there are
+    assert n_back > 0 and n_least > 0 and n_back + n_least == a["fallback_ticks"]
 
 
 def test_speed_guard_holds_qd_max_through_a_near_singular_posture() -> None:

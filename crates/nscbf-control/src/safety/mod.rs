@@ -636,9 +636,10 @@ impl SafetyLayer {
         }
         match lv.z {
             Some(z) => {
-                out.z = if self.settings.fallback_horizon > 0.0 { self.look_ahead(input, bounds, z_nominal, z) } else { z };
+                let back = self.settings.fallback_horizon > 0.0 && self.nominal_is_safer(input, bounds, z);
+                out.z = if back { z_nominal } else { z };
                 out.slack = lv.first.s;
-                out.fallback = Fallback::LeastViolation;
+                out.fallback = if back { Fallback::Nominal } else { Fallback::LeastViolation };
             }
             None => {
                 out.z = bounds.clamp(bounds.prev);
@@ -647,9 +648,9 @@ impl SafetyLayer {
         }
     }
 
-    /// The least violation `least`, or `nominal` (z = 0 as far as this tick's box allows) where heading back
-    /// to nominal is predicted safer over the horizon (`safety/horizon.rs`).
-    fn look_ahead(&mut self, input: &SafetyInput<'_>, bounds: &Bounds, nominal: [f64; 2], least: [f64; 2]) -> [f64; 2] {
+    /// Whether heading back to nominal is predicted safer over the horizon than following the least
+    /// violation `least` (`safety/horizon.rs`).
+    fn nominal_is_safer(&mut self, input: &SafetyInput<'_>, bounds: &Bounds, least: [f64; 2]) -> bool {
         let b = &input.barrier;
         let accel = b.mass_inv * (b.u_nominal - b.data.coriolis_qd);
         let situation = Situation {
@@ -674,11 +675,7 @@ impl SafetyLayer {
             horizon: self.settings.fallback_horizon,
         };
         let rate = [bounds.step[0] / input.dt, bounds.step[1] / input.dt];
-        if self.horizon.nominal_is_safer(&situation, bounds.prev, least, rate, input.dt, bounds.lo_static, bounds.hi_static) {
-            nominal
-        } else {
-            least
-        }
+        self.horizon.nominal_is_safer(&situation, bounds.prev, least, rate, input.dt, bounds.lo_static, bounds.hi_static)
     }
 
     /// The paper's safety shutdown of the null-space motion: spring off; the damper stays at least nominal

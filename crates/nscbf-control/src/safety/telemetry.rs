@@ -15,6 +15,9 @@ pub enum Fallback {
     LeastViolation,
     /// Last tick's z, kept inside this tick's box and tank (nothing better was found).
     Hold,
+    /// The least violation's look-ahead headed back to nominal: z toward 0 as far as this tick's box allows
+    /// (`fallback_horizon`, docs/safety.md "Infeasibility").
+    Nominal,
     /// The paper's shutdown of the null-space spring (policy `shutdown`, or the last resort when the
     /// tank could not be kept otherwise).
     Shutdown,
@@ -27,6 +30,7 @@ impl Fallback {
             Self::None => "none",
             Self::LeastViolation => "least_violation",
             Self::Hold => "hold",
+            Self::Nominal => "nominal",
             Self::Shutdown => "shutdown",
         }
     }
@@ -131,7 +135,7 @@ pub struct SafetyTelemetry {
     pub infeasible: bool,
     /// Ticks with `infeasible` since reset.
     pub infeasible_ticks: u64,
-    /// "none", "least_violation", "hold" or "shutdown".
+    /// "none", "least_violation", "nominal", "hold" or "shutdown".
     pub fallback: Fallback,
     /// Ticks with a fallback since reset.
     pub fallback_ticks: u64,
@@ -184,7 +188,7 @@ pub const SAFETY_TELEMETRY_SCHEMA: &str = r#"{
     "tank_cannot_restore": {"type": "boolean", "description": "stiffness below nominal, no demanding row, tank row active"},
     "infeasible": {"type": "boolean"},
     "infeasible_ticks": {"type": "integer"},
-    "fallback": {"type": "string", "enum": ["none", "least_violation", "hold", "shutdown"]},
+    "fallback": {"type": "string", "enum": ["none", "least_violation", "nominal", "hold", "shutdown"]},
     "fallback_ticks": {"type": "integer"},
     "repaired": {"type": "boolean"},
     "solve_time_us": {"type": "number"},
