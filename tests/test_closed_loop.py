@@ -205,6 +205,15 @@ def test_speed_guard_holds_qd_max_through_a_near_singular_posture() -> None:
         assert m["qd_limit_ratio_max"] <= 0.95 * 1.01
 
 
+def without_and_with(sc: scn.Scenario, **off) -> tuple[dict, dict[str, dict]]:
+    """no_qp's metrics with the [controller] settings `off` (a bound switched off), and both variants'
+    with the scenario's own, by variant."""
+    lifted = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), **off))
+    without = runner.run_variants(lifted, ["no_qp"], None, progress=False, record=False)[0].metrics
+    return without, {r.variant: r.metrics for r in runner.run_variants(sc, ["no_qp", "ns_qp"], None, progress=False,
+                                                                       record=False)}
+
+
 def test_speed_guard_holds_the_tip_speed_toward_a_far_reference(tmp_path: Path) -> None:
     """A waypoint 0.52 m away (up, back and sideways, clear of the table) reached in 0.1 s with a stiffer
     task (1500 N/m, as a user may set it) and the task spring's saturation off (it alone would keep the
@@ -219,9 +228,7 @@ def test_speed_guard_holds_the_tip_speed_toward_a_far_reference(tmp_path: Path) 
     path.write_text(path.read_text().replace("[controller]\n", "[controller]\ncartesian_stiffness = [1500.0, 1500.0, 1500.0, 50.0, 50.0, 50.0]\n"
                                                    + NO_TASK_SATURATION))
     sc = scn.load(path)
-    off = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), tip_speed_max=1e3))
-    unbounded = runner.run_variants(off, ["no_qp"], None, progress=False, record=False)[0].metrics
-    res = {r.variant: r.metrics for r in runner.run_variants(sc, ["no_qp", "ns_qp"], None, progress=False, record=False)}
+    unbounded, res = without_and_with(sc, tip_speed_max=1e3)
     print(f"\ntip speed: {unbounded['tip_speed_max_m_s']:.2f} m/s without the tip's bound, "
           + ", ".join(f"{v} {m['tip_speed_max_m_s']:.3f} m/s" for v, m in res.items()) + " with it")
     assert unbounded["tip_speed_max_m_s"] > 1.7
@@ -245,10 +252,7 @@ def test_task_spring_saturation_bounds_the_return_from_a_large_error(tmp_path: P
     goal = np.asarray(scn.load_model(probe).pose(q0))[:3, 3] + [-0.2, 0.2, 0.15]
     path = scenario_file(tmp_path, q0=q0, duration=2.5, task=f"{{ t = 0.001, position = {goal.tolist()} }}", name="step")
     sc = scn.load(path)
-    linear = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), task_velocity_limit=1e6,
-                                                     task_angular_velocity_limit=1e6))
-    fast = runner.run_variants(linear, ["no_qp"], None, progress=False, record=False)[0].metrics
-    res = {r.variant: r.metrics for r in runner.run_variants(sc, ["no_qp", "ns_qp"], None, progress=False, record=False)}
+    fast, res = without_and_with(sc, task_velocity_limit=1e6, task_angular_velocity_limit=1e6)
     print(f"\ntip speed back from 0.32 m: {fast['tip_speed_max_m_s']:.3f} m/s with the linear spring, "
           + ", ".join(f"{v} {m['tip_speed_max_m_s']:.3f} m/s" for v, m in res.items()) + " saturated")
     assert fast["tip_speed_max_m_s"] > 2 * 0.5
@@ -326,9 +330,7 @@ def test_speed_guard_holds_the_tip_rotation_in_a_fast_hand_turn(tmp_path: Path) 
     path = hand_turn_scenario(tmp_path, at=0.2, angle=1.5)
     path.write_text(path.read_text().replace("[controller]\n", "[controller]\n" + NO_TASK_SATURATION))
     sc = scn.load(path)
-    off = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), tip_angular_speed_max=1e3))
-    unbounded = runner.run_variants(off, ["no_qp"], None, progress=False, record=False)[0].metrics
-    res = {r.variant: r.metrics for r in runner.run_variants(sc, ["no_qp", "ns_qp"], None, progress=False, record=False)}
+    unbounded, res = without_and_with(sc, tip_angular_speed_max=1e3)
     print(f"\ntip turn rate: {unbounded['tip_angular_speed_max_rad_s']:.2f} rad/s without the bound, "
           + ", ".join(f"{v} {m['tip_angular_speed_max_rad_s']:.3f} rad/s" for v, m in res.items()) + " with it")
     assert unbounded["tip_angular_speed_max_rad_s"] > 2.5 and unbounded["tip_angular_speed_violation_ticks"] > 0

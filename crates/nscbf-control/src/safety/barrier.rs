@@ -105,6 +105,18 @@ pub fn class_k(h: f64, omega: f64) -> f64 {
     h.signum() * power
 }
 
+/// The signed root of (31), sroot(2 a_br gap), gap = d_i - D_s,i: continuous through d = D_s and
+/// increasing in d, so h = sroot + d_dot keeps its meaning outside the safe distance.
+pub fn braking_root(a_br: f64, gap: f64) -> f64 {
+    let theta = 2.0 * a_br * gap;
+    let root_abs = theta.abs().sqrt();
+    if theta >= 0.0 {
+        root_abs
+    } else {
+        -root_abs
+    }
+}
+
 /// Builds the row for one pair; `motion` holds the products of J_i, rho_i's Jacobian on the link.
 pub fn barrier_row(
     settings: &SafetySettings,
@@ -128,10 +140,8 @@ pub fn barrier_row(
     };
     let d_dot = n.dot(&v_rel);
     let d_s = capsule_radius + obstacle.radius + settings.margin;
-    let theta = 2.0 * a_br * (d - d_s);
-    let root_abs = theta.abs().sqrt();
-    // Signed root: continuous through d = D_s and increasing in d, so h keeps its meaning outside.
-    let root = if theta >= 0.0 { root_abs } else { -root_abs };
+    let root = braking_root(a_br, d - d_s);
+    let root_abs = root.abs();
     let h = root + d_dot;
     // d/dt of the signed root is a d_dot / sqrt|theta| on both sides; the floor keeps it finite at 0.
     let floored = root_abs < settings.sqrt_floor;
@@ -177,7 +187,7 @@ pub fn barrier_row(
         a_z,
         b_z,
         relaxed,
-        inside: theta < 0.0,
+        inside: root < 0.0,
         floored,
         n_fallback: cp.n_fallback,
         interior: cp.interior,

@@ -20,7 +20,7 @@
 use nalgebra::Vector3;
 use nscbf_model::{RobotData, RobotModel, Vec7};
 
-use super::barrier::BarrierRow;
+use super::barrier::{braking_root, BarrierRow};
 use super::capsule::{ClosestPoint, WorldSegment};
 use super::{CapsuleSpec, Obstacle, ObstacleShape, MAX_CAPSULES};
 
@@ -162,8 +162,8 @@ impl Horizon {
             for (r, prev) in s.rows.iter().zip(self.previous.iter_mut()) {
                 let (Some(seg), Some(ob)) = (segments.get(r.capsule), s.obstacles.get(r.obstacle)) else { continue };
                 let d = ClosestPoint::to_obstacle(seg, &moved(ob, t), None).d;
-                let theta = 2.0 * s.a_br * (d - (r.d - r.gap));
-                let h = theta.signum() * theta.abs().sqrt() + (d - *prev) / dt;
+                // (31) at the predicted distance, D_s = d - gap from the row
+                let h = braking_root(s.a_br, d - (r.d - r.gap)) + (d - *prev) / dt;
                 *prev = d;
                 if h.is_finite() {
                     worst = worst.min(h);

@@ -285,6 +285,8 @@ pub struct SafetyLayer {
     /// lo, hi of the last tick's box.
     last_box: ([f64; 2], [f64; 2]),
     bodies: BodyTerms,
+    /// This tick's nominal joint acceleration M^-1 (k^d - C qd): the speed rows' and the look-ahead's.
+    nominal_accel: Vec7,
     /// The fallback's look-ahead (`fallback_horizon`).
     horizon: Horizon,
     telemetry: SafetyTelemetry,
@@ -328,6 +330,7 @@ impl SafetyLayer {
             proposed: LayerState::initial(settings),
             last_box: ([0.0; 2], [0.0; 2]),
             bodies: BodyTerms::default(),
+            nominal_accel: Vec7::zeros(),
             horizon: Horizon::new(model, n_pairs),
             telemetry: SafetyTelemetry::default(),
         };
@@ -533,6 +536,8 @@ impl SafetyLayer {
             counts.demanding += usize::from(row.b < 0.0);
             self.qp_rows.push(row);
         }
+        let b = &input.barrier;
+        self.nominal_accel = b.mass_inv * (b.u_nominal - b.data.coriolis_qd);
         counts.speed = self.push_speed_rows(input);
         self.qp_rows.push(bounds.tank.row());
         counts
@@ -549,7 +554,7 @@ impl SafetyLayer {
         if !(input.m_n > 0.0) {
             return 0;
         }
-        let a_nom = b.mass_inv * (b.u_nominal - b.data.coriolis_qd);
+        let a_nom = self.nominal_accel;
         let qd_max = b.model.qd_max();
         let mut kept = 0;
         // Rows 0..7: joint i, speed qd_i, its nominal acceleration a_nom_i, gain Z_i / M_N. Row 7: the
@@ -652,7 +657,7 @@ impl SafetyLayer {
     /// violation `least` (`safety/horizon.rs`).
     fn nominal_is_safer(&mut self, input: &SafetyInput<'_>, bounds: &Bounds, least: [f64; 2]) -> bool {
         let b = &input.barrier;
-        let accel = b.mass_inv * (b.u_nominal - b.data.coriolis_qd);
+        let accel = &self.nominal_accel;
         let situation = Situation {
             model: b.model,
             capsules: &self.capsules,
@@ -660,7 +665,7 @@ impl SafetyLayer {
             obstacles: b.obstacles,
             q: input.q,
             qd: b.qd,
-            accel: &accel,
+            accel,
             z: input.z,
             mode: NullMode {
                 m_n: input.m_n,
@@ -669,7 +674,7 @@ impl SafetyLayer {
                 x: input.z.dot(input.dq),
                 x_s: input.spring_saturation,
                 v_n: b.v_n,
-                a_n: b.n_t.dot(&accel),
+                a_n: b.n_t.dot(accel),
             },
             a_br: self.settings.a_br,
             horizon: self.settings.fallback_horizon,
