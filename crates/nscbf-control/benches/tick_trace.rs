@@ -151,6 +151,8 @@ fn controller(trace: &Trace, max_obstacles: usize) -> Controller {
 struct TickInfo {
     status: String,
     iterations: u64,
+    /// Clarabel solves behind the tick's verdict (0 where the layer decided alone).
+    solves: u64,
     rows: u64,
 }
 
@@ -165,6 +167,7 @@ fn info(c: &Controller) -> TickInfo {
     TickInfo {
         status: v.get("qp_status").and_then(|s| s.as_str()).unwrap_or("?").to_owned(),
         iterations: v.get("iterations").and_then(|s| s.as_u64()).unwrap_or(0),
+        solves: v.get("solves").and_then(|s| s.as_u64()).unwrap_or(0),
         rows: v.get("rows").and_then(|s| s.as_u64()).unwrap_or(0),
     }
 }
@@ -434,8 +437,9 @@ fn main() {
             let calls: Vec<&TickInfo> = infos.iter().filter(|i| i.clarabel()).collect();
             let iterations: u64 = calls.iter().map(|i| i.iterations).sum();
             let not_solved = calls.iter().filter(|i| i.status != "Solved").count();
+            let solves: u64 = infos.iter().map(|i| i.solves).sum();
             println!(
-                "{}: {} ticks replayed once; {} Clarabel calls, {iterations} iterations, {not_solved} not Solved; torque vs recorded {tau_diff:.3e} Nm; torque digest {digest:016x}",
+                "{}: {} ticks replayed once; {} QP ticks, {solves} Clarabel calls, {iterations} iterations, {not_solved} not Solved; torque vs recorded {tau_diff:.3e} Nm; torque digest {digest:016x}",
                 t.name,
                 times.len(),
                 calls.len()

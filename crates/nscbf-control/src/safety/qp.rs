@@ -448,6 +448,8 @@ pub struct TieredQp {
     /// Rows with their nearness key, for selecting the reduced QP's first rows.
     keyed: Vec<(f64, QpRow)>,
     beta: f64,
+    /// The feasible polygon's two vertex buffers (plain instances only; see [`FeasiblePolygon`]).
+    polygon: Option<FeasiblePolygon>,
 }
 
 /// Rows the reduced QP starts from: the smallest tier's capacity (one obstacle point's 8 capsule rows
@@ -473,7 +475,9 @@ impl TieredQp {
             c = 4 * (c - 1) + 1;
         }
         tiers.push(TwoVarQp::new(capacity, beta, slack_weight, settings)?);
-        Ok(Self { tiers, scratch: Vec::with_capacity(capacity), keyed: Vec::with_capacity(capacity), beta })
+        // with a slack every instance is feasible: nothing to certify
+        let polygon = slack_weight.is_none().then(|| FeasiblePolygon::new(capacity));
+        Ok(Self { tiers, scratch: Vec::with_capacity(capacity), keyed: Vec::with_capacity(capacity), beta, polygon })
     }
 
     /// Largest row count accepted.
@@ -493,6 +497,13 @@ impl TieredQp {
             }
         }
         let n = self.scratch.len();
+        if let Some(polygon) = &mut self.polygon {
+            // Clarabel proves infeasibility only after 25-40 iterations (6 for a solve); in two variables
+            // an empty feasible set is a clipped-away polygon, certified in a few hundred instructions
+            if polygon.is_clearly_empty(&self.scratch, lo, hi, self.beta) {
+                return QpSolution::without_solve(SolverStatus::PrimalInfeasible, false);
+            }
+        }
         if n <= REDUCED_ROWS {
             return Self::solve_in(&mut self.tiers, &self.scratch, lo, hi);
         }
@@ -544,6 +555,69 @@ impl TieredQp {
     }
 }
 
+/// Relaxation (scaled variables, relative to 1 + the box's radius) by which every row is loosened before
+/// the polygon is clipped: only an instance infeasible by more than this is certified without Clarabel, so
+/// that near the boundary, where a tolerance decides, Clarabel's verdict stands (its tolerances are 1e-8).
+const EMPTY_MARGIN: f64 = 1e-7;
+
+/// The feasible set of the plain QP, {lo <= z <= hi, a_i . z <= b_i}, as a convex polygon: the box clipped
+/// by each row in turn (Sutherland-Hodgman on a convex polygon: each clip adds at most one vertex, so
+/// 4 + rows vertices suffice, allocated once). Used only to certify emptiness.
+pub struct FeasiblePolygon {
+    vertices: Vec<[f64; 2]>,
+    clipped: Vec<[f64; 2]>,
+}
+
+impl FeasiblePolygon {
+    /// Buffers for up to `rows` rows.
+    pub fn new(rows: usize) -> Self {
+        Self { vertices: Vec::with_capacity(rows + 4), clipped: Vec::with_capacity(rows + 4) }
+    }
+
+    /// Whether no z in the box satisfies every row even with the rows loosened by [`EMPTY_MARGIN`] (in
+    /// the QP's scaled variables, y = [dk, beta dd]). False whenever in doubt: a row or bound that is not
+    /// finite, an empty box, or more vertices than the buffers hold (which convex clipping cannot make).
+    pub fn is_clearly_empty(&mut self, rows: &[QpRow], lo: [f64; 2], hi: [f64; 2], beta: f64) -> bool {
+        if !(lo[0] <= hi[0] && lo[1] <= hi[1]) || ![lo[0], lo[1], hi[0], hi[1]].iter().all(|v| v.is_finite()) {
+            return false;
+        }
+        let radius = lo[0].abs().max(hi[0].abs()).hypot(beta * lo[1].abs().max(hi[1].abs()));
+        let margin = EMPTY_MARGIN * (1.0 + radius);
+        self.vertices.clear();
+        self.vertices.extend([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]]);
+        for r in rows {
+            let norm = row_norm(r.a[0], r.a[1] / beta);
+            if !(norm.is_finite() && r.b.is_finite()) {
+                return false;
+            }
+            let b = r.b + margin * norm;
+            let side = |v: &[f64; 2]| r.a[0] * v[0] + r.a[1] * v[1] - b;
+            self.clipped.clear();
+            let n = self.vertices.len();
+            for i in 0..n {
+                let (v, w) = (self.vertices[i], self.vertices[(i + 1) % n]);
+                let (sv, sw) = (side(&v), side(&w));
+                let crossing = (sv <= 0.0) != (sw <= 0.0);
+                if self.clipped.len() + usize::from(sv <= 0.0) + usize::from(crossing) > self.clipped.capacity() {
+                    return false; // never pushes past the capacity (no allocation)
+                }
+                if sv <= 0.0 {
+                    self.clipped.push(v);
+                }
+                if crossing {
+                    let t = sv / (sv - sw);
+                    self.clipped.push([v[0] + t * (w[0] - v[0]), v[1] + t * (w[1] - v[1])]);
+                }
+            }
+            if self.clipped.is_empty() {
+                return true;
+            }
+            std::mem::swap(&mut self.vertices, &mut self.clipped);
+        }
+        false
+    }
+}
+
 /// |(x, y)| for a row's coefficients, which the layer compares with their norm several times per row and
 /// tick: sqrt(x^2 + y^2) where the squares keep their range, else `f64::hypot` (whose scaling costs ~45
 /// instructions in glibc, 8 % of a tick with 32 obstacle points; docs/performance.md). Within an ulp of
@@ -592,5 +666,60 @@ mod normalise_tests {
         }
         assert_eq!(normalise([f64::NAN, 1.0, 0.0], 1.0, 10.0), ([0.0; 3], -1.0));
         assert_eq!(normalise([f64::INFINITY, 1.0, 0.0], 1.0, 10.0), ([0.0; 3], -1.0));
+    }
+}
+
+#[cfg(test)]
+mod polygon_tests {
+    use super::{FeasiblePolygon, QpRow};
+
+    fn row(a: [f64; 2], b: f64) -> QpRow {
+        QpRow { a, b, slack: 0.0 }
+    }
+
+    #[test]
+    fn an_empty_feasible_set_is_certified_and_a_nonempty_or_doubtful_one_is_not() {
+        let mut p = FeasiblePolygon::new(8);
+        let (lo, hi) = ([-1.0, -1.0], [1.0, 1.0]);
+        assert!(p.is_clearly_empty(&[row([1.0, 0.0], -2.0)], lo, hi, 1.0), "x <= -2 excludes the box");
+        // a strip 0.4 <= x <= 0.5 inside the box, then cut off by y >= 0.5 and x + y <= 0.8
+        let strip = [row([1.0, 0.0], 0.5), row([-1.0, 0.0], -0.4)];
+        assert!(!p.is_clearly_empty(&strip, lo, hi, 1.0));
+        let cut = [strip[0], strip[1], row([0.0, -1.0], -0.5), row([1.0, 1.0], 0.8)];
+        assert!(p.is_clearly_empty(&cut, lo, hi, 1.0), "x >= 0.4, y >= 0.5 and x + y <= 0.8 meet nowhere");
+        let touching = [strip[0], strip[1], row([0.0, -1.0], -0.5), row([1.0, 1.0], 0.9)];
+        assert!(!p.is_clearly_empty(&touching, lo, hi, 1.0), "they meet in the single point (0.4, 0.5)");
+        // infeasible by less than the margin: Clarabel's tolerances decide, so no certificate
+        let gap = |g: f64| [row([1.0, 0.0], 0.3), row([-1.0, 0.0], -0.3 - g)];
+        assert!(!p.is_clearly_empty(&gap(1e-9), lo, hi, 1.0));
+        assert!(p.is_clearly_empty(&gap(1e-3), lo, hi, 1.0));
+        // the margin is measured in the scaled variables y = [dk, beta dd]: a gap of 1e-4 in dd is 1e-7
+        // in y1 at beta = 1e-3, under the two rows' margins of 2e-7 each
+        let dd_gap = [row([0.0, 1.0], 0.3), row([0.0, -1.0], -0.3001)];
+        assert!(p.is_clearly_empty(&dd_gap, lo, hi, 1.0));
+        assert!(!p.is_clearly_empty(&dd_gap, lo, hi, 1e-3));
+        // whatever is not finite, and an empty box, are left to Clarabel
+        assert!(!p.is_clearly_empty(&[row([f64::NAN, 0.0], -2.0)], lo, hi, 1.0));
+        assert!(!p.is_clearly_empty(&[row([1.0, 0.0], f64::NEG_INFINITY)], lo, hi, 1.0));
+        assert!(!p.is_clearly_empty(&[], [1.0, 0.0], [0.0, 1.0], 1.0));
+    }
+
+    #[test]
+    fn many_rows_clip_within_the_buffers_allocated_once() {
+        // 200 tangents of the circle of radius 0.5: a 200-gon; then one row that misses it by 0.01
+        let n = 200;
+        let mut rows: Vec<QpRow> = (0..n)
+            .map(|k| {
+                let t = std::f64::consts::TAU * k as f64 / n as f64;
+                row([t.cos(), t.sin()], 0.5)
+            })
+            .collect();
+        let mut p = FeasiblePolygon::new(n + 1);
+        let caps = (p.vertices.capacity(), p.clipped.capacity());
+        assert!(!p.is_clearly_empty(&rows, [-1.0; 2], [1.0; 2], 1.0));
+        assert!(p.vertices.len() > 100, "{} vertices", p.vertices.len());
+        rows.push(row([-1.0, 0.0], -0.51));
+        assert!(p.is_clearly_empty(&rows, [-1.0; 2], [1.0; 2], 1.0));
+        assert_eq!((p.vertices.capacity(), p.clipped.capacity()), caps, "no buffer grew");
     }
 }

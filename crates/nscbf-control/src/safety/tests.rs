@@ -192,7 +192,7 @@ fn qp_matches_exact_enumeration_on_random_instances() {
     let mut rng = StdRng::seed_from_u64(7);
     let settings = QpSolverSettings::default();
     let n = 12_000;
-    let (mut feasible, mut infeasible, mut ambiguous, mut almost) = (0, 0, 0, 0);
+    let (mut feasible, mut infeasible, mut ambiguous, mut almost, mut certified) = (0, 0, 0, 0, 0);
     let (mut worst_obj, mut worst_viol): (f64, f64) = (0.0, f64::NEG_INFINITY);
     // One instance per beta (P is fixed per episode); the row capacity exceeds every instance.
     for case in 0..n {
@@ -234,6 +234,8 @@ fn qp_matches_exact_enumeration_on_random_instances() {
             }
             None => {
                 infeasible += 1;
+                // the tiered QP's polygon certifies it without Clarabel, unless within its margin
+                certified += usize::from(t.calls == 0 && t.status == clarabel::solver::SolverStatus::PrimalInfeasible);
                 assert!(
                     matches!(
                         sol.status,
@@ -247,9 +249,11 @@ fn qp_matches_exact_enumeration_on_random_instances() {
         }
     }
     println!(
-        "QP oracle: {n} instances, {feasible} feasible, {infeasible} infeasible, {ambiguous} within 1e-6 of the boundary, \
-         {almost} AlmostSolved; worst relative objective error {worst_obj:.2e}, worst violation {worst_viol:.2e}"
+        "QP oracle: {n} instances, {feasible} feasible, {infeasible} infeasible ({certified} certified by the polygon), \
+         {ambiguous} within 1e-6 of the boundary, {almost} AlmostSolved; worst relative objective error {worst_obj:.2e}, \
+         worst violation {worst_viol:.2e}"
     );
+    assert!(certified * 100 >= 99 * infeasible, "the polygon certifies {certified} of {infeasible} infeasible instances");
     assert!(feasible > 3000 && infeasible > 3000, "both verdicts must be well represented");
     assert!(ambiguous * 100 < n, "boundary cases must be rare ({ambiguous})");
 }
