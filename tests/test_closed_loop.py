@@ -271,6 +271,23 @@ def test_task_spring_saturation_bounds_the_return_from_a_large_error(tmp_path: P
     assert clear.sum() > 0.9 * len(err) and np.array_equal(flags[clear], err[clear] > x_s)
 
 
+def test_q_d_inside_the_joint_limits_keeps_a_flipped_wrist_on_its_task(tmp_path: Path) -> None:
+    """The start of the any-start family's episode 270 (docs/soundness.md), holding its pose with no one
+    near: (16)'s q_D puts joint 6 at 3.94 rad, past its 3.75 limit, and its spring pushes the wrist into the
+    stop; the guard brakes joint 6 and the task gives way (hundreds of mm). With q_D kept 0.1 rad inside
+    the limits (the default) the pose is held and no joint comes near its stop, in both variants."""
+    q0 = [-0.49413225891530166, -0.9486482695032408, 1.4163436359351227, -2.387352577649919,
+          1.2200493468404359, 3.62557677892941, 2.4872560826384706]
+    sc = scn.load(scenario_file(tmp_path, q0=q0, duration=3.0, task="", name="flipped_wrist"))
+    paper, res = without_and_with(sc, q_desired={"within_limits": False})
+    print(f"\nflipped wrist: task error max {1e3 * paper['task_error_max_m']:.0f} mm with (16)'s q_D, "
+          + ", ".join(f"{v} {1e3 * m['task_error_max_m']:.3f} mm" for v, m in res.items()) + " inside the limits")
+    assert paper["task_error_max_m"] > 0.1 and paper["speed_guard_ticks"] > 0
+    for m in res.values():
+        assert m["contacts"] == 0 and m["task_error_max_m"] < 1e-3 and m["speed_guard_ticks"] == 0
+        assert m["qd_limit_ratio_max"] < 0.5 and m["q_limit_margin_min_rad"] > 0.05
+
+
 NO_TASK_SATURATION = "task_velocity_limit = 1e6\ntask_angular_velocity_limit = 1e6\n"
 
 

@@ -74,7 +74,8 @@ def null_space(model: RobotModel, q: _F64) -> tuple[_F64, _F64]:
 
 def solve_q_desired(model: RobotModel, pose: _F64, q_init: _F64) -> _F64:
     """q_D of the paper's (16): the configuration nearest q_mid whose tip pose is `pose` (4x4), solved from
-    q_init; ValueError if it does not converge or `pose` is not a rigid transform."""
+    q_init, without the controller's band inside the joint limits (`q_desired.within_limits`); ValueError if
+    it does not converge or `pose` is not a rigid transform."""
 
 def capsule_distances(model: RobotModel, q: _F64, points: _F64) -> dict[str, _F64]:
     """For obstacle points (k,3): closest points "rho" (n_caps,k,3) on each capsule's segment, "d" (n_caps,k)

@@ -182,6 +182,7 @@ MECHANISMS_OFF: dict[str, dict[str, Any]] = {
     "task feedforward": {"task_feedforward": False},
     "saturated null-space spring": {"nullspace_velocity_limit": 1e6},
     "saturated task spring": {"task_velocity_limit": 1e6, "task_angular_velocity_limit": 1e6},
+    "q_D inside the joint limits (-> (16))": {"q_desired": {"within_limits": False}},
     "speed guard (joint and tip speed and turn rate, joint position limits)": {"speed_guard": False},
     "joint and null-space speed rows": {"safety": {"speed_limit_fraction": 1.0, "speed_gamma": 1e6,
                                                    "nullspace_speed_limit": 1e6}},

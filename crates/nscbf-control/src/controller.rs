@@ -419,7 +419,9 @@ impl Controller {
         finite("pose", target.translation.vector.as_slice())?;
         finite("pose", target.rotation.coords.as_slice())?;
         let mut data = RobotData::new(model);
-        let settings = QDesiredSettings { max_iterations, ..QDesiredSettings::default() };
+        // the paper's (16), without the controller's band inside the limits: what a pose's reachability
+        // check (the campaign families' task generator) has always asked
+        let settings = QDesiredSettings { max_iterations, within_limits: false, ..QDesiredSettings::default() };
         Ok(solve_q_desired(model, &mut data, target, q_init, &settings))
     }
 }

@@ -11,7 +11,13 @@
 //! minima are fixed points. The result is a local minimiser, continued from the previous tick.
 //!
 //! Joint limits: q_D is not clamped. Clamping would break pose(q_D) = xi_D, which Lemma III.1 relies on,
-//! and the spring acts only along Z anyway; q_D outside the limits is counted in the telemetry instead.
+//! and the spring acts only along Z anyway. Instead (`within_limits`, default) the objective gains a stiff
+//! quadratic penalty beyond `limit_margin` inside each limit, 1/2 LIMIT_PENALTY excess^2: where (16)'s
+//! minimiser lies beyond a limit (a wrist flipped near its stop, docs/soundness.md) q_D stops at the margin
+//! (past it by |Z grad| / (LIMIT_PENALTY Z_i^2), a few mrad) on the same self-motion manifold, so the pose is kept
+//! and the spring no longer pushes the arm into the stop. Inside the margins the penalty and its
+//! gradient are exactly zero: q_D is (16)'s (bit for bit where no iterate on the way entered the
+//! penalty). q_D outside the limits is counted in the telemetry.
 
 use nalgebra::{Isometry3, Matrix6, Vector6};
 use nscbf_model::{Mat6x7, RobotData, RobotModel, Vec7};
@@ -30,6 +36,52 @@ const MIN_SLOPE: f64 = 0.1;
 /// Damping of J J^T in the pose step (J J^T has eigenvalues ~1e-2..1 on the Panda): keeps the step
 /// defined at a singular J and changes a converged solution by nothing measurable.
 const POSE_STEP_DAMPING: f64 = 1e-14;
+/// Stiffness of the joint-limit penalty (per rad^2, against the unit weight of |q - q_mid|^2).
+const LIMIT_PENALTY: f64 = 1e4;
+
+/// The band inside the joint limits that q_D keeps to (`within_limits`), or none.
+#[derive(Debug, Clone, Copy)]
+struct Band {
+    lo: Vec7,
+    hi: Vec7,
+}
+
+impl Band {
+    fn of(model: &RobotModel, settings: &QDesiredSettings) -> Option<Self> {
+        let m = settings.limit_margin;
+        // a range narrower than twice the margin: its middle
+        let mid = model.q_mid();
+        settings.within_limits.then(|| Band {
+            lo: Vec7::from_fn(|i, _| (model.q_min()[i] + m).min(mid[i])),
+            hi: Vec7::from_fn(|i, _| (model.q_max()[i] - m).max(mid[i])),
+        })
+    }
+
+    /// How far q is past the band, per joint (0 inside), and which joints are past it.
+    fn excess(band: Option<&Self>, q: &Vec7) -> (Vec7, u8) {
+        let mut excess = Vec7::zeros();
+        let mut mask = 0u8;
+        if let Some(b) = band {
+            for i in 0..7 {
+                let e = (q[i] - b.hi[i]).max(0.0) + (q[i] - b.lo[i]).min(0.0);
+                if e != 0.0 {
+                    excess[i] = e;
+                    mask |= 1 << i;
+                }
+            }
+        }
+        (excess, mask)
+    }
+}
+
+/// The gradient of the objective 1/2 |q - q_mid|^2 (+ the band's penalty), and the active penalty's mask.
+fn gradient(q: &Vec7, q_mid: &Vec7, band: Option<&Band>) -> (Vec7, u8) {
+    let (excess, mask) = Band::excess(band, q);
+    if mask == 0 {
+        return (q - q_mid, 0);
+    }
+    (q - q_mid + excess * LIMIT_PENALTY, mask)
+}
 
 /// Result of one solve.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -82,11 +134,13 @@ pub fn solve_q_desired_reusing(
     last: &mut Option<QDesiredEvaluation>,
 ) -> QDesiredSolution {
     let q_mid = model.q_mid();
+    let band = Band::of(model, settings);
     let mut q = *q_init;
     let mut iterations = 0;
     // The previous iterate's Z makes the minors one LU (see minors_null_vector_near).
     let mut hint: Option<Vec7> = None;
-    let mut slope: Option<f64> = None;
+    // d phi / ds and the penalty's mask where it was measured (it jumps where a joint enters the penalty)
+    let mut slope: Option<(f64, u8)> = None;
     let mut last_step = f64::INFINITY;
     let mut reusable = last.take().filter(|l| l.q == *q_init);
     loop {
@@ -105,7 +159,8 @@ pub fn solve_q_desired_reusing(
         let (j, c) = (here.jacobian, here.minors);
         let manipulability = c.norm();
         let z = c / manipulability;
-        let phi = if manipulability >= RANK_EPS { z.dot(&(q - q_mid)) } else { 0.0 };
+        let (grad, mask) = gradient(&q, &q_mid, band.as_ref());
+        let phi = if manipulability >= RANK_EPS { z.dot(&grad) } else { 0.0 };
         let residual = e.norm();
         let finite = residual.is_finite() && phi.is_finite();
         let converged = finite && residual <= settings.tolerance && phi.abs() <= settings.tolerance;
@@ -123,17 +178,17 @@ pub fn solve_q_desired_reusing(
             hint = Some(z);
             // d phi / ds changes little over small steps: re-measure it only after a large one (chord Newton).
             let ds = match slope {
-                Some(ds) if last_step <= SLOPE_REUSE_STEP => ds,
+                Some((ds, at)) if last_step <= SLOPE_REUSE_STEP && at == mask => ds,
                 _ => {
                     let q_h = q + z * FD_STEP;
                     model.update_kinematics(data, &q_h);
                     let c_h = minors_null_vector_near(&data.jacobian, &z);
                     // Same orientation as z (the minors keep their sign over 1e-6 rad unless J is singular there).
                     let z_h = c_h / (c_h.norm() * c_h.dot(&z).signum());
-                    (z_h.dot(&(q_h - q_mid)) - phi) / FD_STEP
+                    (z_h.dot(&gradient(&q_h, &q_mid, band.as_ref()).0) - phi) / FD_STEP
                 }
             };
-            slope = Some(ds);
+            slope = Some((ds, mask));
             let s = if ds > 0.0 { -phi / ds.max(MIN_SLOPE) } else { -phi };
             if s.is_finite() {
                 dq += z * s;
@@ -266,6 +321,58 @@ mod tests {
         let max = iterations.iter().copied().max().unwrap_or(0);
         assert!(max <= 4, "warm start needs up to {max} iterations");
         eprintln!("q_D tracking: mean {mean:.2} iterations, max {max}");
+    }
+
+    /// With `within_limits`, q_D minimises the penalised objective along the self-motion manifold and stays
+    /// within a few mrad of the band; where (16)'s minimiser is inside the band it is the same, bit for bit.
+    #[test]
+    fn q_d_stays_inside_the_joint_limits_on_the_same_pose() {
+        let model = panda();
+        let mut data = RobotData::new(&model);
+        let mut rng = StdRng::seed_from_u64(270);
+        let paper = QDesiredSettings { within_limits: false, ..cold() };
+        let band = Band::of(&model, &cold()).unwrap();
+        let objective = |q: &Vec7| {
+            let (e, _) = Band::excess(Some(&band), q);
+            0.5 * (q - model.q_mid()).norm_squared() + 0.5 * LIMIT_PENALTY * e.norm_squared()
+        };
+        let (mut outside, mut inside, mut worst_excess) = (0, 0, 0.0f64);
+        // the start of the any-start family's episode 270: (16) puts joint 6 at 3.94 rad, past its 3.75 limit
+        let mut starts = vec![Vec7::from_column_slice(&[-0.49, -0.95, 1.42, -2.39, 1.22, 3.63, 2.49])];
+        let (lo, hi) = (model.q_min(), model.q_max());
+        starts.extend((0..800).map(|_| Vec7::from_fn(|i, _| rng.random_range(lo[i] + 0.1..hi[i] - 0.1))));
+        for q0 in starts {
+            model.update_kinematics(&mut data, &q0);
+            let target = data.tip_pose;
+            let free = solve_q_desired(&model, &mut data, &target, &q0, &paper);
+            let sol = solve_q_desired(&model, &mut data, &target, &q0, &cold());
+            if !(free.converged && sol.converged) {
+                continue; // near a singular posture: the tests above cover convergence
+            }
+            let (e_free, _) = Band::excess(Some(&band), &free.q);
+            if e_free.amax() == 0.0 {
+                inside += 1;
+                // (16)'s minimiser is the band's too: a warm start there (as every tick's solve is) stays
+                let again = solve_q_desired(&model, &mut data, &target, &free.q, &cold());
+                assert!(again.converged && again.q == free.q, "inside the band q_D is (16)'s: {} vs {}", again.q, free.q);
+                continue;
+            }
+            outside += 1;
+            model.update_kinematics(&mut data, &sol.q);
+            assert!(pose_error(&target, &data.tip_pose).norm() <= 1e-9, "the pose is kept");
+            let (e, _) = Band::excess(Some(&band), &sol.q);
+            worst_excess = worst_excess.max(e.amax());
+            // past it by |Z grad| / (LIMIT_PENALTY Z_i^2): a few mrad against the 0.1 rad margin
+            assert!(e.amax() <= 1e-2, "q_D {} past the band by {}", sol.q, e.amax());
+            // a minimum of the penalised objective along the manifold
+            let z = minors_null_vector(&data.jacobian).normalize();
+            for delta in [-0.05, -0.01, -0.001, 0.001, 0.01, 0.05] {
+                let q_n = project_to_pose(&model, &mut data, &target, sol.q + z * delta);
+                assert!(objective(&q_n) >= objective(&sol.q) - 1e-12, "neighbour at {delta} is lower");
+            }
+        }
+        assert!(outside >= 50 && inside >= 20, "{outside} starts with (16)'s q_D past the band, {inside} inside");
+        eprintln!("q_D within limits: {outside} starts past the band (worst excess {worst_excess:.1e} rad), {inside} inside");
     }
 
     #[test]

@@ -64,11 +64,16 @@ pub struct QDesiredSettings {
     pub tolerance: f64,
     /// Largest joint step of one iteration, infinity norm (rad); longer steps are scaled down.
     pub step_limit: f64,
+    /// Keep q_D at least `limit_margin` inside every joint limit (a bound (16) does not have; false: the
+    /// paper's (16), whose minimiser can lie beyond a limit the spring then pushes the arm into).
+    pub within_limits: bool,
+    /// How far inside the joint limits q_D stays (rad), with `within_limits`.
+    pub limit_margin: f64,
 }
 
 impl Default for QDesiredSettings {
     fn default() -> Self {
-        Self { max_iterations: 10, tolerance: 1e-10, step_limit: 0.3 }
+        Self { max_iterations: 10, tolerance: 1e-10, step_limit: 0.3, within_limits: true, limit_margin: 0.1 }
     }
 }
 
@@ -223,6 +228,9 @@ impl ControllerSettings {
         }
         positive("q_desired.tolerance", qd.tolerance)?;
         positive("q_desired.step_limit", qd.step_limit)?;
+        if !(qd.limit_margin >= 0.0 && qd.limit_margin <= 0.5) {
+            return Err(SettingsError::new("q_desired.limit_margin", format!("must be in [0, 0.5] rad, got {:?}", qd.limit_margin)));
+        }
         let s = self.torque_limit_scale;
         if !(s.is_finite() && s > 0.0 && s <= 1.0) {
             return Err(SettingsError::new("torque_limit_scale", format!("must be in (0, 1], got {s:?}")));
@@ -461,6 +469,12 @@ impl ControllerSettingsBuilder {
         self.inner.q_desired.step_limit = step;
         self
     }
+    /// Default true, with a margin of 0.1 rad.
+    pub fn q_desired_within_limits(mut self, within: bool, margin: f64) -> Self {
+        self.inner.q_desired.within_limits = within;
+        self.inner.q_desired.limit_margin = margin;
+        self
+    }
     /// Default 1.0.
     pub fn torque_limit_scale(mut self, s: f64) -> Self {
         self.inner.torque_limit_scale = s;
@@ -626,6 +640,8 @@ mod tests {
         assert_eq!(err(r#"{"torque_rate_limit": 0}"#).key, "torque_rate_limit");
         assert_eq!(err(r#"{"q_desired": {"max_iterations": 0}}"#).key, "q_desired.max_iterations");
         assert_eq!(err(r#"{"q_desired": {"step_limit": -0.1}}"#).key, "q_desired.step_limit");
+        assert_eq!(err(r#"{"q_desired": {"limit_margin": -0.01}}"#).key, "q_desired.limit_margin");
+        assert_eq!(err(r#"{"q_desired": {"limit_margin": 0.6}}"#).key, "q_desired.limit_margin");
         assert_eq!(err(r#"{"max_obstacles": 100000}"#).key, "max_obstacles");
         assert_eq!(err(r#"{"max_obstacles": 0}"#).key, "max_obstacles");
         assert_eq!(err(r#"{"nullspace_stiffness": 1e308}"#).key, "nullspace_stiffness");

@@ -123,7 +123,7 @@ const FLOAT_KEYS: &[&str] = &[
     "safety.sqrt_floor", "safety.activation_h", "safety.activation_distance", "safety.alpha_fraction",
     "safety.k_c", "safety.eps_k", "safety.eps_d", "safety.k_max", "safety.d_max", "safety.damping_step_limit",
     "safety.z_rate_share", "safety.beta", "safety.slack_weight", "safety.fallback_min_gain", "safety.tank.initial", "safety.tank.delta",
-    "safety.tank.max", "q_desired.tolerance", "q_desired.step_limit",
+    "safety.tank.max", "q_desired.tolerance", "q_desired.step_limit", "q_desired.limit_margin",
 ];
 
 fn settings_json(values: &[(usize, f64)], variant: Variant) -> String {
