@@ -172,3 +172,25 @@ def test_sample_cli_prints_a_file_that_nscbf_run_accepts(tmp_path: Path, capsys:
     assert main(["campaign", "sample", str(TINY), "--index", "-1"]) == 2
     with pytest.raises(ScenarioError, match="no_such.toml: cannot read"):
         fam.load(tmp_path / "no_such.toml")
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "scenarios" / "families").glob("*.toml")), ids=lambda p: p.stem)
+def test_every_shipped_family_samples_valid_scenarios(path: Path, tmp_path: Path) -> None:
+    """Each shipped family loads and its first episodes are ordinary scenario files (the loader's checks),
+    with the start posture inside the joint limits and the episode named after the family."""
+    f = fam.load(path)
+    model = nscbf.RobotModel.from_urdf(str(ROOT / "models" / "panda.urdf"))
+    sampled = 0
+    for i in range(3):
+        try:
+            ep = fam.sample(f, i)
+        except ScenarioError as e:  # a generator that ran out of tries: named, and rare
+            assert "max_tries" in str(e)
+            continue
+        (tmp_path / f"{i}.toml").write_text(ep.toml())
+        sc = scn.load(tmp_path / f"{i}.toml")
+        q0 = np.asarray(sc.robot.q0)
+        assert np.all(q0 >= np.asarray(model.q_min)) and np.all(q0 <= np.asarray(model.q_max))
+        assert sc.name.startswith(f.name)
+        sampled += 1
+    assert sampled >= 2
