@@ -13,10 +13,10 @@
 //! Joint limits: q_D is not clamped. Clamping would break pose(q_D) = xi_D, which Lemma III.1 relies on,
 //! and the spring acts only along Z anyway. Instead (`within_limits`, default) the objective gains a stiff
 //! quadratic penalty beyond `limit_margin` inside each limit, 1/2 LIMIT_PENALTY excess^2: where (16)'s
-//! minimiser lies beyond a limit (a wrist flipped near its stop, docs/soundness.md) q_D stops at the margin
-//! (past it by |Z grad| / (LIMIT_PENALTY Z_i^2), a few mrad) on the same self-motion manifold, so the pose is kept
-//! and the spring no longer pushes the arm into the stop. Inside the margins the penalty and its
-//! gradient are exactly zero: q_D is (16)'s (bit for bit where no iterate on the way entered the
+//! minimiser lies beyond a limit (a wrist flipped near its stop, docs/soundness.md) q_D stops at the
+//! margin (past it by |Z grad| / (LIMIT_PENALTY Z_i^2), a few mrad) on the same self-motion manifold, so
+//! the pose is kept and the spring no longer pushes the arm into the stop. Inside the margins the penalty
+//! and its gradient are exactly zero: q_D is (16)'s (bit for bit where no iterate on the way entered the
 //! penalty). q_D outside the limits is counted in the telemetry.
 
 use nalgebra::{Isometry3, Matrix6, Vector6};

@@ -498,8 +498,8 @@ impl TieredQp {
         }
         let n = self.scratch.len();
         if let Some(polygon) = &mut self.polygon {
-            // Clarabel proves infeasibility only after 25-40 iterations (6 for a solve); in two variables
-            // an empty feasible set is a clipped-away polygon, certified in a few hundred instructions
+            // the fallback needs only the verdict, and in two variables an empty feasible set is a
+            // clipped-away polygon: certified without a solve (docs/performance.md)
             if polygon.is_clearly_empty(&self.scratch, lo, hi, self.beta) {
                 return QpSolution::without_solve(SolverStatus::PrimalInfeasible, false);
             }
