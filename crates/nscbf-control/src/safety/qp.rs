@@ -281,8 +281,7 @@ impl TwoVarQp {
         }
         // z = 0, the unconstrained minimiser, is the optimum whenever it satisfies every row; Clarabel is
         // not called then (its iterations can stall when the solution activates no constraint).
-        let zero_ok = rows.iter().all(|r| r.b >= 0.0) && lo[0] <= 0.0 && lo[1] <= 0.0 && hi[0] >= 0.0 && hi[1] >= 0.0;
-        if zero_ok {
+        if zero_is_feasible(rows, lo, hi) {
             return QpSolution::without_solve(SolverStatus::Solved, true);
         }
         let beta = self.beta;
@@ -497,9 +496,10 @@ impl TieredQp {
             }
         }
         let n = self.scratch.len();
-        if let Some(polygon) = &mut self.polygon {
+        if let Some(polygon) = self.polygon.as_mut().filter(|_| !zero_is_feasible(&self.scratch, lo, hi)) {
             // the fallback needs only the verdict, and in two variables an empty feasible set is a
-            // clipped-away polygon: certified without a solve (docs/performance.md)
+            // clipped-away polygon: certified without a solve (docs/performance.md); not where z = 0
+            // is feasible, which the instance answers without a solve anyway
             if polygon.is_clearly_empty(&self.scratch, lo, hi, self.beta) {
                 return QpSolution::without_solve(SolverStatus::PrimalInfeasible, false);
             }
@@ -553,6 +553,11 @@ impl TieredQp {
             None => QpSolution::without_solve(SolverStatus::NumericalError, false),
         }
     }
+}
+
+/// z = 0, the unconstrained minimiser, satisfies every row and the box: then it is the optimum.
+fn zero_is_feasible(rows: &[QpRow], lo: [f64; 2], hi: [f64; 2]) -> bool {
+    rows.iter().all(|r| r.b >= 0.0) && lo[0] <= 0.0 && lo[1] <= 0.0 && hi[0] >= 0.0 && hi[1] >= 0.0
 }
 
 /// Relaxation (scaled variables, relative to 1 + the box's radius) by which every row is loosened before
