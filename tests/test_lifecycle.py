@@ -3,6 +3,7 @@ complete; SIGINT, SIGTERM and SIGHUP end the episode with complete files; a SIGK
 of simulated time, leaves no stale metrics file, and `nscbf recover` rebuilds a file that the strict
 (indexed) reader and `nscbf report` accept. Every process here is a real subprocess."""
 
+import io
 import json
 import os
 import signal
@@ -14,8 +15,9 @@ from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
+from mcap.records import Channel, Message
 
-from nscbf.recording import read_recording, series_for_metrics
+from nscbf.recording import Scan, read_recording, series_for_metrics
 from test_readback import short_scenario
 
 NSCBF = [sys.executable, "-m", "nscbf"]
@@ -35,38 +37,44 @@ def start_run(scenario: Path, out: Path) -> subprocess.Popen:
                             preexec_fn=_as_in_a_terminal)
 
 
+def truth_ticks(partial: Path) -> int:
+    """/truth messages in a snapshot of the growing .partial file, counted from its records without decoding
+    them. Decoding is slow (read_recording takes 177 s over the 87 MB that this 600 s episode writes in 8 s
+    of wall time, and the wait that decoded the growing file took 1-3 s here), so that wait could outlast the
+    episode under load, and Popen.send_signal then sends nothing to a process that has exited 0: the
+    likely cause of the failure of 2026-12-25 (exit 0, empty stderr), which had looked like a lost signal."""
+    channels: set[int] = set()
+    ticks = 0
+    for record in Scan(partial).records(io.BytesIO(partial.read_bytes())):
+        if isinstance(record, Channel) and record.topic == "/truth":
+            channels.add(record.id)
+        elif isinstance(record, Message) and record.channel_id in channels:
+            ticks += 1
+    return ticks
+
+
 def wait_for_episode(out: Path, stem: str, proc: subprocess.Popen, ticks: int = 200) -> None:
     """Until the episode is well under way: its .partial file holds `ticks` ticks of /truth."""
     partial = out / f"{stem}.mcap.partial"
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         assert proc.poll() is None, proc.communicate()
-        if partial.exists() and partial.stat().st_size > 0:
-            rec = read_recording(partial)  # a linear scan that stops where the file ends
-            if "/truth" in rec.topics and len(rec["/truth"]) >= ticks:
-                return
+        if partial.exists() and partial.stat().st_size > 0 and truth_ticks(partial) >= ticks:
+            assert proc.poll() is None, "the episode ended while its .partial file was being read"
+            return
         time.sleep(0.05)
     raise AssertionError("the episode did not start")
 
 
 @pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_a_signal_mid_episode_leaves_a_complete_recording_and_metrics(tmp_path, sig, code) -> None:
-    # long enough that the signal comes mid-episode however fast the loop runs and however slowly the poll
-    # re-reads the growing .partial file (it is interrupted after ~0.2 s of simulated time)
+    # 600 s of simulated time run in about 8 s of wall time; the wait above takes a fraction of a second
     scenario = short_scenario(tmp_path, duration=600.0)
     out = tmp_path / "out"
     proc = start_run(scenario, out)
     wait_for_episode(out, "join_boxes", proc)
     proc.send_signal(sig)
-    try:
-        _, err = proc.communicate(timeout=15)
-    except subprocess.TimeoutExpired:
-        # Once (a clean-clone `make test`, SIGINT, 2026-12-25) the first signal was lost and the 600 s
-        # episode ran to its end with exit 0; not reproduced in 22 runs since, cause not found. A second
-        # signal still has to end the episode with complete files; the loss is printed, not hidden.
-        print(f"\n{signal.Signals(sig).name}: the first signal did not end the episode within 15 s; sent again")
-        proc.send_signal(sig)
-        _, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=60)
     assert proc.returncode == code, err
     assert "Traceback" not in err and f"interrupted ({signal.Signals(sig).name})" in err
     assert sorted(p.name for p in out.iterdir()) == ["join_boxes.mcap", "join_boxes.metrics.json"]
