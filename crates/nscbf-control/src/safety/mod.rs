@@ -625,8 +625,8 @@ impl SafetyLayer {
         out
     }
 
-    /// The least worst barrier violation (see [`least_violation`]); if its first stage fails, last
-    /// tick's z is held (inside this tick's box; `repair` keeps the tank).
+    /// The least worst barrier violation (see [`least_violation`]); if its first stage fails, z heads back
+    /// to nominal as far as this tick's box allows (`repair` keeps the tank).
     fn least_violation(&mut self, input: &SafetyInput<'_>, bounds: &Bounds, out: &mut Outcome) {
         let (lo, hi) = (bounds.lo, bounds.hi);
         // nominal: no variation, as far as this tick's box allows
@@ -646,9 +646,13 @@ impl SafetyLayer {
                 out.slack = lv.first.s;
                 out.fallback = if back { Fallback::Nominal } else { Fallback::LeastViolation };
             }
+            // No z in this tick's box meets the hard rows (numerically, or because the rate limits keep
+            // z near last tick's, whose torque breaks a speed row by more than one tick can undo): head
+            // back to nominal, where every speed row holds by construction. Holding last tick's z instead
+            // kept it there for good once that happened (k and d never restored).
             None => {
-                out.z = bounds.clamp(bounds.prev);
-                out.fallback = Fallback::Hold;
+                out.z = z_nominal;
+                out.fallback = Fallback::Nominal;
             }
         }
     }

@@ -13,10 +13,9 @@ pub enum Fallback {
     None,
     /// The least worst barrier violation (slack QP, then the objective at that slack).
     LeastViolation,
-    /// Last tick's z, kept inside this tick's box and tank (nothing better was found).
-    Hold,
-    /// The least violation's look-ahead headed back to nominal: z toward 0 as far as this tick's box allows
-    /// (`fallback_horizon`, docs/safety.md "Infeasibility").
+    /// z toward 0 as far as this tick's box allows: the least violation's look-ahead predicted heading back
+    /// to nominal safer (`fallback_horizon`), or its first stage found no z meeting the hard rows
+    /// (docs/safety.md "Infeasibility").
     Nominal,
     /// The paper's shutdown of the null-space spring (policy `shutdown`, or the last resort when the
     /// tank could not be kept otherwise).
@@ -29,7 +28,6 @@ impl Fallback {
         match self {
             Self::None => "none",
             Self::LeastViolation => "least_violation",
-            Self::Hold => "hold",
             Self::Nominal => "nominal",
             Self::Shutdown => "shutdown",
         }
@@ -135,7 +133,7 @@ pub struct SafetyTelemetry {
     pub infeasible: bool,
     /// Ticks with `infeasible` since reset.
     pub infeasible_ticks: u64,
-    /// "none", "least_violation", "nominal", "hold" or "shutdown".
+    /// "none", "least_violation", "nominal" or "shutdown" (recordings before 2026-12-25 may say "hold").
     pub fallback: Fallback,
     /// Ticks with a fallback since reset.
     pub fallback_ticks: u64,
@@ -188,7 +186,7 @@ pub const SAFETY_TELEMETRY_SCHEMA: &str = r#"{
     "tank_cannot_restore": {"type": "boolean", "description": "stiffness below nominal, no demanding row, tank row active"},
     "infeasible": {"type": "boolean"},
     "infeasible_ticks": {"type": "integer"},
-    "fallback": {"type": "string", "enum": ["none", "least_violation", "nominal", "hold", "shutdown"]},
+    "fallback": {"type": "string", "enum": ["none", "least_violation", "nominal", "shutdown"]},
     "fallback_ticks": {"type": "integer"},
     "repaired": {"type": "boolean"},
     "solve_time_us": {"type": "number"},

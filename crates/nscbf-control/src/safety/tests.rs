@@ -1255,7 +1255,7 @@ fn recorded_names_equal_the_serialized_ones() {
                AlmostDualInfeasible, MaxIterations, MaxTime, NumericalError, InsufficientProgress, CallbackTerminated] {
         assert_eq!(serde_json::to_value(st).ok(), Some(serde_json::Value::from(st.as_str())));
     }
-    for f in [Fallback::None, Fallback::LeastViolation, Fallback::Nominal, Fallback::Hold, Fallback::Shutdown] {
+    for f in [Fallback::None, Fallback::LeastViolation, Fallback::Nominal, Fallback::Shutdown] {
         assert_eq!(serde_json::to_value(f).ok(), Some(serde_json::Value::from(f.as_str())));
     }
 }
