@@ -41,6 +41,23 @@ waypoints = [{{ t = 0.0, position = {list(head)} }}]
     return path
 
 
+def test_fallback_heads_back_to_nominal_where_no_z_meets_the_hard_rows() -> None:
+    """any_start episode 913: the head shoves the arm until joint 6 sits on its stop; the least violation
+    has left k low and d high (k_n + dk_n 6.25, d_n + dd_n 60.75 Nm/rad, Nms/rad), and from 4.45 s on no z
+    in the box that the rate limits allow around it meets the hard rows (a speed row is active on each of
+    those ticks), so the least violation's first stage fails on every tick. Holding last tick's z there
+    (before 2026-12-25) kept k and d to the end of the episode, 2.4 s after the last demanding row; heading
+    back to nominal restores them."""
+    from nscbf.campaign import family as fam
+
+    sc = fam.sample(fam.load(REPO / "scenarios" / "families" / "any_start.toml"), 913).scenario
+    m = runner.run_variants(sc, ["ns_qp"], None, progress=False, record=False)[0].metrics
+    print(f"\nany_start 913: released {m['stiffness_release_t']:.3f} s, restored after {m['stiffness_restore_s']} s")
+    assert m["contacts"] > 0 and m["stiffness_release_t"] <= m["duration_s"] - 2.0
+    assert m["stiffness_restore_s"] is not None and m["stiffness_restore_s"] <= 2.0
+    assert abs(m["k_n_final_ratio"] - 1.0) < 0.01 and abs(m["d_n_final_ratio"] - 1.0) < 0.01
+
+
 def episode(path: Path, variant: str, out: Path) -> runner.EpisodeResult:
     sc = scn.load(path)
     res = runner.run_episode(sc, variant, out, progress=False)
@@ -73,7 +90,8 @@ def test_end_effector_converges_to_a_fixed_pose(tmp_path: Path) -> None:
 
 
 def test_null_space_motion_lowers_q_mid_distance_while_tip_stays(tmp_path: Path) -> None:
-    path = scenario_file(tmp_path, q0=Q_OFF_MID, duration=3.0, task="")
+    # 6 s: the self-motion covers |q - q_D| = 0.9 rad at the spring's 0.2 rad/s, then settles
+    path = scenario_file(tmp_path, q0=Q_OFF_MID, duration=6.0, task="")
     out = {v: episode(path, v, tmp_path / v) for v in ("ns_qp", "no_ns")}
     ns = out["ns_qp"].series
     nn = out["no_ns"].series
@@ -159,11 +177,14 @@ def test_fallback_look_ahead_keeps_a_self_motion_that_carries_a_link_away(tmp_pa
     for a sliver of the shoulder row's dh/dt, stops that motion, and ends less safe than constant stiffness
     (in MuJoCo's true state, h_min and D_min below no_qp's). With the look-ahead (the default) it heads back
     to nominal where that is predicted safer: h_min and D_min at no_qp's or better, and /safety names those
-    ticks' fallback "nominal"."""
+    ticks' fallback "nominal". At the self-motion's speed of the day the look-ahead was made for, 0.5 rad/s:
+    at the default 0.2 rad/s the spring carries the link away slowly enough that stopping it costs little
+    here (the one-tick rule's h_min -0.196 against no_qp's -0.222)."""
     from nscbf.campaign import family as fam
     from nscbf.recording import read_recording
 
     sc = fam.sample(fam.load(REPO / "scenarios" / "families" / "assembly_cell.toml"), 962).scenario
+    sc = dataclasses.replace(sc, controller={**scn._thaw(sc.controller), "nullspace_velocity_limit": 0.5})
     res = {"no_qp": runner.run_variants(sc, ["no_qp"], None, progress=False, record=False)[0].metrics}
     recorded = runner.run_episode(sc, "ns_qp", tmp_path, progress=False)
     assert recorded.error is None, recorded.error
@@ -188,10 +209,13 @@ def test_fallback_look_ahead_keeps_a_self_motion_that_carries_a_link_away(tmp_pa
 def test_speed_guard_holds_qd_max_through_a_near_singular_posture() -> None:
     """assembly_cell episode 981: its random task takes ns_qp's arm through a near-singular posture, where
     tracking the reference asks more joint speed than the Panda has (docs/soundness.md). With the joint speed guard (default) no joint of either variant exceeds the guard's 0.95 qd_max
-    beyond the 1 kHz steps; without it ns_qp passes qd_max, so the case exercises the guard."""
+    beyond the 1 kHz steps; without it ns_qp passes qd_max, so the case exercises the guard. At the
+    self-motion's 0.5 rad/s of the day it was found: at the default 0.2 rad/s this arm no longer reaches
+    that posture at speed (0.42 qd_max without the guard)."""
     from nscbf.campaign import family as fam
 
     sc = fam.sample(fam.load(REPO / "scenarios" / "families" / "assembly_cell.toml"), 981).scenario
+    sc = dataclasses.replace(sc, controller={**scn._thaw(sc.controller), "nullspace_velocity_limit": 0.5})
     res = {r.variant: r.metrics for r in runner.run_variants(sc, ["no_qp", "ns_qp"], None, progress=False,
                                                               record=False)}
     off = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), speed_guard=False))

@@ -659,7 +659,7 @@ mod tests {
         let mut data = RobotData::new(c.model());
         c.model().update_kinematics(&mut data, &q0);
         let reference = TaskReference::fixed(&data.tip_pose);
-        let log = simulate(&mut c, q0, reference, 3.0);
+        let log = simulate(&mut c, q0, reference, 6.0); // at the spring's 0.2 rad/s
         let first = log.first().unwrap();
         let last = log.last().unwrap();
         let worst_tip = log.iter().map(|n| n.task_error_norm_m).fold(0.0, f64::max);

@@ -143,7 +143,7 @@ impl Default for ControllerSettings {
             cartesian_damping: [100.0, 100.0, 100.0, 6.0, 6.0, 6.0],
             nullspace_stiffness: 10.0,
             nullspace_damping: 3.5,
-            nullspace_velocity_limit: 0.5,
+            nullspace_velocity_limit: 0.2,
             task_velocity_limit: 0.5,
             task_angular_velocity_limit: 1.0,
             q_desired: QDesiredSettings::default(),
@@ -432,9 +432,13 @@ impl ControllerSettingsBuilder {
         self.inner.nullspace_damping = d_n;
         self
     }
-    /// Default 0.5 rad/s: a self-motion from a far start posture settles at this null-space speed (each
-    /// joint's share |Z_i| v_N <= v_N, |Z| = 1), well inside the Panda's 2.175-2.61 rad/s, leaving the rest
-    /// to the task. Without it k_n = 10 at |Z dq| = 1.6 rad drives v_N to several rad/s.
+    /// Default 0.2 rad/s: a self-motion from a far start posture settles at this null-space speed (each
+    /// joint's share |Z_i| v_N <= v_N, |Z| = 1), far inside the Panda's 2.175-2.61 rad/s. A slower
+    /// self-motion sweeps the links into fewer people's paths and passes the near-singular postures on its
+    /// way at a smaller lag between variants; below about this speed the QP's dk_n, which scales the same
+    /// saturated displacement, loses its authority to yield (the campaigns that chose it:
+    /// docs/soundness.md, "The self-motion's speed"). Without a limit k_n = 10 at |Z dq| = 1.6 rad drives
+    /// v_N to several rad/s.
     pub fn nullspace_velocity_limit(mut self, v: f64) -> Self {
         self.inner.nullspace_velocity_limit = v;
         self

@@ -67,8 +67,9 @@ pub struct TankSettings {
 impl Default for TankSettings {
     fn default() -> Self {
         // Sized for recovery: restoring k_n = 10 from eps_k costs phi(Z dq) 9.9 <= x_s |Z dq| 9.9 with the
-        // spring's saturation x_s = 0.175 rad and |Z dq| <= 3 rad in the workspace, about 5 J; the tank
-        // starts with that and may hold one more (docs/safety.md "Energy tank").
+        // spring's saturation x_s and |Z dq| <= 3 rad in the workspace: about 5 J at x_s = 0.175 rad
+        // (nullspace_velocity_limit 0.5 rad/s), 2 J at the default 0.07 rad (0.2 rad/s). The tank starts
+        // with 5 J and may hold 10 (docs/safety.md "Energy tank").
         Self { initial: 5.0, delta: 0.01, max: 10.0, potential: TankPotential::Spring }
     }
 }
