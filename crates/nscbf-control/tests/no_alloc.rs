@@ -163,10 +163,11 @@ fn step_allocates_nothing_of_its_own() {
 
     // The head inside the elbow's protective distance and closing on it: the rows cannot all hold, and the
     // least-violation fallback with its look-ahead (fallback_horizon, the default) runs on most ticks; its
-    // predictions (forward kinematics, the null-space mode) allocate nothing either. Clarabel builds its
-    // timer tree lazily: the first solve that takes a rarer path adds a node, once per solver (one more
-    // allocation on one of these 1000 ticks). So the ticks are run once to warm the solvers, then replayed
-    // from the same start and measured.
+    // predictions (forward kinematics, the null-space mode) allocate nothing either. On a cold run one of
+    // these 1000 ticks allocates once more inside a solve, with the size of Clarabel's timer table (whose
+    // timers it builds lazily, so a rarer path adds one once per solver), and a replay of the same ticks
+    // on warm solvers does not. So the ticks are run once to warm the solvers, then replayed from the
+    // same start and measured.
     lp.controller = Controller::new(lp.model.clone(), ControllerSettings::default(), 1e-3).expect("valid controller");
     lp.head = [Obstacle::sphere(elbow + Vector3::new(0.0, 0.17, 0.0), Vector3::new(0.0, -0.8, 0.0), 0.1), forearm(elbow + Vector3::new(0.0, 3.5, 0.0))];
     (lp.q, lp.qd) = (q, Vec7::zeros());
