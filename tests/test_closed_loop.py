@@ -20,6 +20,11 @@ from conftest import REPO, URDF
 Q_OFF_MID = [0.6, -0.5, -0.7, -2.0, 0.5, 2.4, 0.3]  # |q - q_mid| ~ 1.3 rad, reachable, inside the limits
 
 
+def with_controller(sc: scn.Scenario, **settings) -> scn.Scenario:
+    """The scenario with these top-level [controller] settings replaced."""
+    return dataclasses.replace(sc, controller={**scn._thaw(sc.controller), **settings})
+
+
 def scenario_file(tmp_path: Path, *, q0, duration: float, task: str, head=(1.5, 1.5, 1.5), name="cl") -> Path:
     path = tmp_path / f"{name}.toml"
     path.write_text(f"""
@@ -161,7 +166,7 @@ def test_task_feedforward_removes_the_posture_effect(join_boxes) -> None:
     """The same episode pair with the paper's (14) alone (task_feedforward = false): the tip lags the
     moving reference by a posture-dependent amount, so the elbow's yielding shows at the tip."""
     sc = scn.load(REPO / "scenarios" / "join_boxes.toml")
-    off = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), task_feedforward=False))
+    off = with_controller(sc, task_feedforward=False)
     res = {r.variant: r for r in runner.run_variants(off, ["no_qp", "ns_qp"], None, progress=False, record=False)}
     dev_off = res["ns_qp"].metrics["main_task_deviation_m"]
     dev_on = join_boxes["ns_qp"].metrics["main_task_deviation_m"]
@@ -184,7 +189,7 @@ def test_fallback_look_ahead_keeps_a_self_motion_that_carries_a_link_away(tmp_pa
     from nscbf.recording import read_recording
 
     sc = fam.sample(fam.load(REPO / "scenarios" / "families" / "assembly_cell.toml"), 962).scenario
-    sc = dataclasses.replace(sc, controller={**scn._thaw(sc.controller), "nullspace_velocity_limit": 0.5})
+    sc = with_controller(sc, nullspace_velocity_limit=0.5)
     res = {"no_qp": runner.run_variants(sc, ["no_qp"], None, progress=False, record=False)[0].metrics}
     recorded = runner.run_episode(sc, "ns_qp", tmp_path, progress=False)
     assert recorded.error is None, recorded.error
@@ -215,10 +220,10 @@ def test_speed_guard_holds_qd_max_through_a_near_singular_posture() -> None:
     from nscbf.campaign import family as fam
 
     sc = fam.sample(fam.load(REPO / "scenarios" / "families" / "assembly_cell.toml"), 981).scenario
-    sc = dataclasses.replace(sc, controller={**scn._thaw(sc.controller), "nullspace_velocity_limit": 0.5})
+    sc = with_controller(sc, nullspace_velocity_limit=0.5)
     res = {r.variant: r.metrics for r in runner.run_variants(sc, ["no_qp", "ns_qp"], None, progress=False,
                                                               record=False)}
-    off = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), speed_guard=False))
+    off = with_controller(sc, speed_guard=False)
     unguarded = runner.run_variants(off, ["ns_qp"], None, progress=False, record=False)[0].metrics
     print(f"\nqd / qd_max: ns_qp {res['ns_qp']['qd_limit_ratio_max']:.3f}, no_qp {res['no_qp']['qd_limit_ratio_max']:.3f}, "
           f"ns_qp without the guard {unguarded['qd_limit_ratio_max']:.3f}")
@@ -232,7 +237,7 @@ def test_speed_guard_holds_qd_max_through_a_near_singular_posture() -> None:
 def without_and_with(sc: scn.Scenario, **off) -> tuple[dict, dict[str, dict]]:
     """no_qp's metrics with the [controller] settings `off` (a bound switched off), and both variants'
     with the scenario's own, by variant."""
-    lifted = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), **off))
+    lifted = with_controller(sc, **off)
     without = runner.run_variants(lifted, ["no_qp"], None, progress=False, record=False)[0].metrics
     return without, {r.variant: r.metrics for r in runner.run_variants(sc, ["no_qp", "ns_qp"], None, progress=False,
                                                                        record=False)}
@@ -337,7 +342,7 @@ def test_speed_guard_keeps_the_joints_off_their_mechanical_stops(tmp_path: Path)
 
     path = hand_turn_scenario(tmp_path)
     sc = scn.load(path)
-    off = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), speed_guard=False))
+    off = with_controller(sc, speed_guard=False)
     unguarded = runner.run_variants(off, ["no_qp"], None, progress=False, record=False)[0].metrics
     guarded = runner.run_variants(sc, ["no_qp"], None, progress=False, record=False)[0].metrics
     print(f"\nclosest approach to a joint limit: {unguarded['q_limit_margin_min_rad']:.4f} rad unguarded, "
@@ -390,8 +395,7 @@ def test_position_reflex_is_logged_and_can_stop(tmp_path: Path, reflex: str) -> 
     from nscbf.recording import read_recording
 
     sc = scn.load(hand_turn_scenario(tmp_path, at=3.0))
-    sc = dataclasses.replace(sc, controller=dict(scn._thaw(sc.controller), speed_guard=False),
-                             plant=dataclasses.replace(sc.plant, reflex=reflex))
+    sc = dataclasses.replace(with_controller(sc, speed_guard=False), plant=dataclasses.replace(sc.plant, reflex=reflex))
     res = runner.run_episode(sc, "no_qp", tmp_path / "out", progress=False)
     rec = read_recording(next((tmp_path / "out").glob("*.mcap")))
     entries = [e for e in rec.log if "joint position limit: panda_joint7" in e.message]
