@@ -1,7 +1,9 @@
-"""The probes in scenarios/probes/: scenes written to find where the defaults stop holding (docs/soundness.md,
+"""The probes in scenarios/probes/: scenes that find where the defaults stop holding (docs/soundness.md,
 "Scenes nobody wrote"). They are not shipped scenarios (each breaks one of `nscbf check`'s invariants in
 some variant, as its file says); what does hold in them is asserted here, together with what makes each
-probe a probe (otherwise a change that made it easy would pass it vacuously)."""
+probe a probe (otherwise a change that made it easy would pass it vacuously). A probe whose every
+variant comes to hold every invariant becomes a shipped scenario (stress_fast_reference,
+stress_limits_start)."""
 
 from __future__ import annotations
 
@@ -16,10 +18,7 @@ PROBES = Path(__file__).resolve().parent.parent / "scenarios" / "probes"
 QD_MAX_RATIO = 1.0
 TIP_SPEED_MAX = 1.7  # m/s, the Panda's Cartesian limit
 
-CASES = [
-    ("fast_reference", "no_qp"), ("fast_reference", "ns_qp"), ("fast_reference", "no_ns"),
-    ("limits_start", "no_qp"), ("limits_start", "ns_qp"),
-]
+CASES = [("fast_reference_payload", "no_qp"), ("fast_reference_payload", "ns_qp")]
 
 
 @pytest.mark.parametrize(("probe", "variant"), CASES, ids=[f"{p}-{v}" for p, v in CASES])
@@ -37,5 +36,3 @@ def test_the_guard_holds_joint_and_tip_speed_in_the_probe(probe: str, variant: s
     # what makes it a probe: the guard had to act, and the task could not be followed
     assert m["speed_guard_ticks"] > 100
     assert m["task_error_max_m"] > 0.1
-    if probe == "limits_start":
-        assert m["q_limit_margin_min_rad"] < 0.1  # joints pressed to their position margins

@@ -276,9 +276,13 @@ impl JointSpeedGuard {
     }
 
     /// The same guard anticipating a torque rate limit: each joint's acceleration toward its speed limit is
-    /// also bounded by sqrt(2 J_i (limit_i - |qd_i|)), the acceleration it can still take back before the
-    /// limit at the jerk J_i = `torque_rate` / max_k |M_ki| that changing its own acceleration alone costs
-    /// (the torque M e_i per unit of it).
+    /// also bounded by sqrt(J_i (limit_i - |qd_i|)), at the jerk J_i = `torque_rate` / max_k |M_ki| that
+    /// changing its own acceleration alone costs (the torque M e_i per unit of it). A joint riding this
+    /// bound, and the exponential bound rate (limit_i - |qd_i|) where that is the tighter one, never needs
+    /// more jerk than J_i: along the square root it takes J_i / 2, and the exponential bound, which asks
+    /// rate a_i, is the tighter only where rate a_i <= J_i. (sqrt(2 J_i ...), the stopping curve itself,
+    /// let a joint reach the exponential bound at an acceleration whose tail needed 2 J_i: a sweep faster
+    /// than the arm then starved the guard's correction, docs/soundness.md "Scenes nobody wrote".)
     pub fn with_torque_rate(self, torque_rate: f64) -> Self {
         Self { torque_rate: Some(torque_rate), ..self }
     }
@@ -295,8 +299,8 @@ impl JointSpeedGuard {
         if let Some(rate) = self.torque_rate {
             for i in 0..7 {
                 let jerk = rate / mass.column(i).amax();
-                let up = (2.0 * jerk * (self.limit[i] - qd[i]).max(0.0)).sqrt();
-                let down = (2.0 * jerk * (self.limit[i] + qd[i]).max(0.0)).sqrt();
+                let up = (jerk * (self.limit[i] - qd[i]).max(0.0)).sqrt();
+                let down = (jerk * (self.limit[i] + qd[i]).max(0.0)).sqrt();
                 // only ever tightening (up, down >= 0: never past 0, the speed bounds' rule), keeping lo <= hi
                 hi[i] = hi[i].min(up).max(lo[i]);
                 lo[i] = lo[i].max(-down).min(hi[i]);
@@ -618,10 +622,9 @@ mod tests {
 
     #[test]
     fn the_rate_anticipation_caps_what_cannot_be_taken_back_in_time() {
-        // With J_i = rate / max_k |M_ki|, a joint accelerating at a toward its limit needs a^2 / (2 J_i) of
-        // speed to stop accelerating: the upper bound never exceeds sqrt(2 J_i (limit - qd)), the lower
-        // never falls below -sqrt(2 J_i (limit + qd)), both keep 0 inside where the plain bounds do, and
-        // they are the plain bounds wherever those are tighter.
+        // With J_i = rate / max_k |M_ki|: the upper bound never exceeds sqrt(J_i (limit - qd)), the lower
+        // never falls below -sqrt(J_i (limit + qd)), both keep 0 inside where the plain bounds do, and they
+        // are the plain bounds wherever those are tighter.
         use crate::controller::test_support::panda;
         let model = panda();
         let mut data = RobotData::new(&model);
@@ -637,7 +640,7 @@ mod tests {
             let (lo, hi) = guard.acceleration_bounds(&q, &qd, &data.mass);
             for i in 0..7 {
                 let jerk = rate / (0..7).map(|k| data.mass[(k, i)].abs()).fold(0.0, f64::max);
-                let up = (2.0 * jerk * (limit[i] - qd[i]).max(0.0)).sqrt();
+                let up = (jerk * (limit[i] - qd[i]).max(0.0)).sqrt();
                 assert!(lo[i] <= hi[i] && lo[i] <= 0.0 && hi[i] >= 0.0);
                 assert!(hi[i] <= hi0[i] && lo[i] >= lo0[i], "the anticipation only tightens");
                 assert!((hi[i] - hi0[i].min(up)).abs() <= 1e-12 * (1.0 + up), "joint {i}: {} vs {}", hi[i], hi0[i].min(up));
@@ -649,6 +652,53 @@ mod tests {
             }
         }
         assert!(tightened > 1000 && kept > 1000, "{tightened} tightened, {kept} kept: the sample tests little");
+    }
+
+    #[test]
+    fn a_joint_whose_jerk_is_limited_can_follow_the_anticipated_bound_to_its_speed_limit() {
+        // A joint at its largest allowed acceleration toward its limit, whose acceleration may change by at
+        // most J_i dt per tick (the torque rate that the anticipation counts on), follows the upper bound
+        // down: it never lags it by more than one tick's jerk, and never passes its speed limit. From every
+        // start speed, for every joint, at random postures; the exponential bound's rate varied too, since
+        // the tail it asks for (rate a) is what the square root must leave room for.
+        use crate::controller::test_support::panda;
+        let model = panda();
+        let mut data = RobotData::new(&model);
+        let limit = model.qd_max() * 0.95;
+        let torque_rate = 500.0;
+        let dt = 1e-3;
+        let mut rng = StdRng::seed_from_u64(25);
+        let (mut runs, mut worst_lag, mut exp_bound_reached) = (0, 0.0f64, 0);
+        for _ in 0..8 {
+            let q = crate::controller::test_support::random_q(&model, &mut rng);
+            model.update(&mut data, &q, &Vec7::zeros());
+            for rate in [5.0, 20.0, 80.0] {
+                let guard = JointSpeedGuard::new(limit, f64::INFINITY, rate).with_torque_rate(torque_rate);
+                for i in 0..7 {
+                    let jerk = torque_rate / (0..7).map(|k| data.mass[(k, i)].abs()).fold(0.0, f64::max);
+                    for start in [0.0, 0.5, 0.9] {
+                        let mut qd = Vec7::zeros();
+                        qd[i] = start * limit[i];
+                        let mut a = guard.acceleration_bounds(&q, &qd, &data.mass).1[i];
+                        for _ in 0..3_000 {
+                            qd[i] += a * dt;
+                            let hi = guard.acceleration_bounds(&q, &qd, &data.mass).1[i];
+                            if (hi - rate * (limit[i] - qd[i])).abs() < 1e-12 * (1.0 + hi.abs()) && hi > 0.0 {
+                                exp_bound_reached += 1;
+                            }
+                            // as near the bound as one tick's jerk allows
+                            a = hi.max(a - jerk * dt);
+                            worst_lag = worst_lag.max((a - hi) / (jerk * dt));
+                            assert!(qd[i] <= limit[i] * (1.0 + 1e-9), "joint {i} rate {rate}: qd {} past {}", qd[i], limit[i]);
+                        }
+                        runs += 1;
+                    }
+                }
+            }
+        }
+        println!("{runs} runs, worst lag behind the bound: {worst_lag:.3} ticks of jerk");
+        assert!(worst_lag <= 1.0 + 1e-9, "the bound fell faster than the jerk limit can follow: {worst_lag:.3}");
+        assert!(exp_bound_reached > 1000, "the runs must ride the exponential bound's tail too: {exp_bound_reached}");
     }
 
     #[test]
