@@ -782,7 +782,9 @@ mod tests {
 
     #[test]
     fn speed_guard_holds_the_tip_speed_where_the_impedance_demands_more() {
-        // The default task stepped 0.46 m (a scenario waypoint far from the last, or a jump of the reference):
+        // The default task stepped 0.57 m (a scenario waypoint far from the last, or a jump of the reference;
+        // 0.46 m until the anticipation of the rate limit left room for the guard's exponential tail, which
+        // slowed the joints enough that the smaller step no longer passed 1.7 m/s without the tip's bound):
         // with every joint within its limit the joints' speeds add up to a tip speed past the Panda's 1.7
         // m/s; with the tip's bound (the default) the tip stays within 0.95 of 1.7 m/s, every joint within
         // 0.95 qd_max (to the 1 kHz steps), and the tip still arrives.
@@ -796,7 +798,7 @@ mod tests {
                 .task_velocity_limit(1e6) // the linear spring (14): the step's whole error pulls
                 .build()
                 .unwrap();
-            let shift = |r: &mut TaskReference| r.position += Vector3::new(0.1, 0.4, -0.2);
+            let shift = |r: &mut TaskReference| r.position += Vector3::new(0.1, 0.5, -0.25);
             let c = rigid_body_run(settings, Vec7::from_column_slice(&Q_TOOL_DOWN), shift, 2000, |model, data, q, qd| {
                 model.update_kinematics(data, q);
                 peak[k] = peak[k].max((data.jacobian.fixed_rows::<3>(0) * qd).norm());
