@@ -129,10 +129,12 @@ impl TorqueLimiter {
 /// the command cancels), each joint keeps min(-rate (limit_i + qd_i), 0) <= a_i <= max(rate (limit_i - qd_i), 0),
 /// so that no command drives |qd_i| toward limit_i faster than exponentially, and the tip, at linear
 /// velocity v = J_v qd, keeps d|v|/dt = v^.(J_v a + Jdot_v qd) <= max(rate (tip_limit - |v|), 0), and likewise
-/// its angular velocity w = J_w qd against `tip_rotation_limit`. The bounds
-/// stop at 0: a joint (or tip) beyond its limit got there by an external force (in the simulation, a
-/// person's push), and the guard then only keeps the command from accelerating it further; braking it would
-/// make the arm resist the push, which raised the contact's severity in campaigns.
+/// its angular velocity w = J_w qd against `tip_rotation_limit`. Beyond its limit a joint got there by
+/// a force the model does not know (a person's push, an unknown payload): the guard keeps the command from
+/// accelerating it further and brakes it back at no more than [`OVERSPEED_BRAKE`]. Braking it at the
+/// bound's rate made the arm resist a push, which raised the contact's severity in campaigns; not braking
+/// it at all let an unknown payload's drift creep past qd_max (operator_faults, no_ns). The tip's bounds
+/// stop at 0.
 ///
 /// The corrected acceleration is the point of the joint box and the tip's half-spaces nearest to a
 /// (Euclidean in a, [`project_box_halfspace`], [`project_box_two_halfspaces`]) and the torque is corrected
@@ -190,6 +192,12 @@ impl PositionLimits {
         }
     }
 }
+
+/// A joint beyond its speed bound is braked back toward it at no more than this (rad/s^2): gently enough
+/// that a person's push does not meet resistance (M_ii x 1 rad/s^2 is at most ~3 Nm on the Panda), firmly
+/// enough that a drift the model cannot see (an unknown payload's inertia, the free self-motion of no_ns)
+/// does not creep on past qd_max.
+const OVERSPEED_BRAKE: f64 = 1.0;
 
 /// The tip's bounds act only above this fraction of their limit. Below it the bound (rate x more than half
 /// the limit: 16 m/s^2, 24 rad/s^2) is far from any speed the next ticks can reach, but a large request
@@ -309,12 +317,13 @@ impl JointSpeedGuard {
         (lo, hi)
     }
 
-    /// The acceleration bounds [lo, hi] of every joint at (q, qd); lo <= hi. The speed bounds stop at 0 (a
-    /// joint beyond its speed limit is not braked, see the type's doc); the position bounds brake (a joint
+    /// The acceleration bounds [lo, hi] of every joint at (q, qd); lo <= hi. Beyond its speed limit a joint
+    /// is braked at no more than [`OVERSPEED_BRAKE`] (see the type's doc); the position bounds brake (a joint
     /// heading into its limit must stop before it, pushed or not), and win where the two disagree.
     pub fn bounds(&self, q: &Vec7, qd: &Vec7) -> (Vec7, Vec7) {
-        let mut lo = Vec7::from_fn(|i, _| (-self.rate * (self.limit[i] + qd[i])).min(0.0));
-        let mut hi = Vec7::from_fn(|i, _| (self.rate * (self.limit[i] - qd[i])).max(0.0));
+        let brake = OVERSPEED_BRAKE;
+        let mut lo = Vec7::from_fn(|i, _| (-self.rate * (self.limit[i] + qd[i])).min(brake));
+        let mut hi = Vec7::from_fn(|i, _| (self.rate * (self.limit[i] - qd[i])).max(-brake));
         if let Some(p) = &self.position {
             for i in 0..7 {
                 let (s_up, slope_up) = p.braking(p.q_max[i] - p.margin - q[i]);
@@ -752,6 +761,36 @@ mod tests {
     }
 
     #[test]
+    fn a_drift_the_guard_cannot_see_does_not_creep_past_qd_max() {
+        // A joint asked for far more acceleration than its bound, plus a drift the model does not have (an
+        // unknown payload, a lagging observer) of up to OVERSPEED_BRAKE / 2: the guard's brake beyond the
+        // bound takes it back, so the joint settles within its bound's margin and never reaches qd_max.
+        // Without the brake (the bound stopping at 0, as before) the same drift carries it past qd_max.
+        use crate::controller::test_support::panda;
+        let model = panda();
+        let qd_max = *model.qd_max();
+        let limit = qd_max * 0.95;
+        let guard = JointSpeedGuard::new(limit, f64::INFINITY, 20.0);
+        let q = model.q_mid();
+        let dt = 1e-3;
+        for i in 0..7 {
+            for drift in [0.1, 0.25, 0.5 * OVERSPEED_BRAKE] {
+                let (mut qd, mut qd_old) = (Vec7::zeros(), Vec7::zeros());
+                let mut peak: f64 = 0.0;
+                for _ in 0..20_000 {
+                    let a = guard.bounds(&q, &qd).1[i];
+                    qd[i] += (a + drift) * dt;
+                    peak = peak.max(qd[i]);
+                    let a_old = (20.0 * (limit[i] - qd_old[i])).max(0.0);
+                    qd_old[i] += (a_old + drift) * dt;
+                }
+                assert!(peak < qd_max[i], "joint {i}, drift {drift}: {peak} reached qd_max {}", qd_max[i]);
+                assert!(qd_old[i] > qd_max[i], "joint {i}: without the brake the drift should pass qd_max ({})", qd_old[i]);
+            }
+        }
+    }
+
+    #[test]
     fn speed_guard_bounds_the_model_acceleration_and_leaves_the_rest() {
         use crate::controller::test_support::panda;
         use nscbf_model::RobotData;
@@ -780,7 +819,8 @@ mod tests {
             let a_new = m_inv * (tau + g.correction - c_qd);
             let mut clamped = 0;
             for i in 0..7 {
-                let (lo, hi) = ((-rate * (limit[i] + qd[i])).min(0.0), (rate * (limit[i] - qd[i])).max(0.0));
+                // beyond its bound a joint is braked back at OVERSPEED_BRAKE at most
+                let (lo, hi) = ((-rate * (limit[i] + qd[i])).min(OVERSPEED_BRAKE), (rate * (limit[i] - qd[i])).max(-OVERSPEED_BRAKE));
                 let scale = 1e-9 * (1.0 + a[i].abs());
                 assert!(a_new[i] <= hi + scale && a_new[i] >= lo - scale, "joint {i}: {} not in [{lo}, {hi}]", a_new[i]);
                 if a[i] > hi || a[i] < lo {
