@@ -126,7 +126,8 @@ impl TorqueLimiter {
 
 /// Speed guard: a barrier on each joint's speed and on the tip's linear and angular speed, enforced on the
 /// commanded acceleration. With the model's acceleration a = M^-1 (tau - C qd) (tau without gravity, which
-/// the command cancels), each joint keeps min(-rate (limit_i + qd_i), 0) <= a_i <= max(rate (limit_i - qd_i), 0),
+/// the command cancels), each joint keeps min(-rate (limit_i + qd_i), B) <= a_i <= max(rate (limit_i - qd_i), -B)
+/// (B = [`OVERSPEED_BRAKE`]),
 /// so that no command drives |qd_i| toward limit_i faster than exponentially, and the tip, at linear
 /// velocity v = J_v qd, keeps d|v|/dt = v^.(J_v a + Jdot_v qd) <= max(rate (tip_limit - |v|), 0), and likewise
 /// its angular velocity w = J_w qd against `tip_rotation_limit`. Beyond its limit a joint got there by
@@ -194,7 +195,8 @@ impl PositionLimits {
 }
 
 /// A joint beyond its speed bound is braked back toward it at no more than this (rad/s^2): gently enough
-/// that a person's push does not meet resistance (M_ii x 1 rad/s^2 is at most ~3 Nm on the Panda), firmly
+/// that a person's push does not meet resistance (the torque M e_i x 1 rad/s^2 is at most 3.7 Nm on the
+/// Panda: the largest entry of M over 20,000 random postures, Pinocchio's CRBA), firmly
 /// enough that a drift the model cannot see (an unknown payload's inertia, the free self-motion of no_ns)
 /// does not creep on past qd_max.
 const OVERSPEED_BRAKE: f64 = 1.0;
@@ -309,7 +311,7 @@ impl JointSpeedGuard {
                 let jerk = rate / mass.column(i).amax();
                 let up = (jerk * (self.limit[i] - qd[i]).max(0.0)).sqrt();
                 let down = (jerk * (self.limit[i] + qd[i]).max(0.0)).sqrt();
-                // only ever tightening (up, down >= 0: never past 0, the speed bounds' rule), keeping lo <= hi
+                // only ever tightening (up, down >= 0: the anticipation itself never asks for braking), keeping lo <= hi
                 hi[i] = hi[i].min(up).max(lo[i]);
                 lo[i] = lo[i].max(-down).min(hi[i]);
             }
@@ -321,9 +323,8 @@ impl JointSpeedGuard {
     /// is braked at no more than [`OVERSPEED_BRAKE`] (see the type's doc); the position bounds brake (a joint
     /// heading into its limit must stop before it, pushed or not), and win where the two disagree.
     pub fn bounds(&self, q: &Vec7, qd: &Vec7) -> (Vec7, Vec7) {
-        let brake = OVERSPEED_BRAKE;
-        let mut lo = Vec7::from_fn(|i, _| (-self.rate * (self.limit[i] + qd[i])).min(brake));
-        let mut hi = Vec7::from_fn(|i, _| (self.rate * (self.limit[i] - qd[i])).max(-brake));
+        let mut lo = Vec7::from_fn(|i, _| (-self.rate * (self.limit[i] + qd[i])).min(OVERSPEED_BRAKE));
+        let mut hi = Vec7::from_fn(|i, _| (self.rate * (self.limit[i] - qd[i])).max(-OVERSPEED_BRAKE));
         if let Some(p) = &self.position {
             for i in 0..7 {
                 let (s_up, slope_up) = p.braking(p.q_max[i] - p.margin - q[i]);
